@@ -1,0 +1,133 @@
+//! Environments with Gymnasium's semantics and exact dynamics.
+//!
+//! [`Env`] is the single-environment interface: `reset(seed)` and `step(action)` returning the
+//! observation, reward, `terminated` and `truncated`, as in Gymnasium 1.x. The physics envs
+//! ([`CartPole`], [`Acrobot`], [`MountainCar`], [`MountainCarContinuous`], [`Pendulum`]) behave
+//! like Gymnasium's `env.unwrapped`: they never truncate. [`TimeLimit`] adds Gymnasium's
+//! `TimeLimit` wrapper, and [`make`] builds a registered id with its time limit, like `gym.make`.
+//!
+//! The `*_into` methods write observations into caller-owned slices and never allocate, so that
+//! [`crate::VecEnv`] can step thousands of environments into one contiguous buffer.
+
+mod acrobot;
+mod cartpole;
+mod mountain_car;
+mod mountain_car_continuous;
+mod pendulum;
+mod registry;
+mod time_limit;
+
+pub use acrobot::Acrobot;
+pub use cartpole::CartPole;
+pub use mountain_car::MountainCar;
+pub use mountain_car_continuous::MountainCarContinuous;
+pub use pendulum::Pendulum;
+pub use registry::{ClassicEnv, EnvSpec, GymEnv, REGISTRY, make, spec};
+pub use time_limit::TimeLimit;
+
+use crate::{Result, Space};
+
+/// One action, borrowed: an index for `Discrete` spaces, a slice of floats for `Box` spaces.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action<'a> {
+    /// An index into `Discrete(n)`; anything outside `0..n` is an error.
+    Discrete(i64),
+    /// A point of the action box. Components outside the box are clipped by the environment
+    /// exactly where Gymnasium clips them; NaN or infinite components are errors.
+    Continuous(&'a [f32]),
+}
+
+/// What one step returns besides the observation (which is written into the caller's slice).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// The reward of the transition, in float64 as Gymnasium computes it.
+    pub reward: f64,
+    /// The MDP reached a terminal state: do not bootstrap from the next observation.
+    pub terminated: bool,
+    /// The episode was cut short (time limit): bootstrap from the final observation.
+    pub truncated: bool,
+}
+
+/// A single environment with Gymnasium's semantics.
+pub trait Env: Send {
+    /// The Gymnasium id, such as `"CartPole-v1"`.
+    fn id(&self) -> &'static str;
+    /// The observation space (always a float32 `Box` for herd's environments).
+    fn observation_space(&self) -> Space;
+    /// The action space.
+    fn action_space(&self) -> Space;
+    /// Number of f32 components of one observation.
+    fn obs_dim(&self) -> usize;
+    /// The time limit applied by wrappers, `None` for an unwrapped environment.
+    fn max_episode_steps(&self) -> Option<u32> {
+        None
+    }
+    /// Starts a new episode and writes its first observation into `obs` (length
+    /// [`Env::obs_dim`]). `Some(seed)` reseeds the environment's generator first, so the same
+    /// seed always gives the same episode; `None` continues the current random stream.
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]);
+    /// Advances one step and writes the new observation into `obs`.
+    fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome>;
+    /// Writes the observation of the current state into `obs`.
+    fn observe_into(&self, obs: &mut [f32]);
+    /// The physics state, Gymnasium's `env.unwrapped.state`, as float64.
+    fn state(&self) -> Vec<f64>;
+    /// Overwrites the physics state (Gymnasium's `env.unwrapped.state = …`); it does not reset
+    /// the episode's step count.
+    fn set_state(&mut self, state: &[f64]) -> Result<()>;
+
+    /// Allocating convenience over [`Env::reset_into`].
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {
+        let mut obs = vec![0.0; self.obs_dim()];
+        self.reset_into(seed, &mut obs);
+        obs
+    }
+
+    /// Allocating convenience over [`Env::step_into`]: `(obs, outcome)`.
+    fn step(&mut self, action: Action<'_>) -> Result<(Vec<f32>, StepOutcome)> {
+        let mut obs = vec![0.0; self.obs_dim()];
+        let outcome = self.step_into(action, &mut obs)?;
+        Ok((obs, outcome))
+    }
+}
+
+/// Checks a discrete action against `Discrete(n)` and returns it as an index.
+pub(crate) fn discrete_action(env: &'static str, action: Action<'_>, n: usize) -> Result<usize> {
+    match action {
+        Action::Discrete(a) if (0..n as i64).contains(&a) => Ok(a as usize),
+        Action::Discrete(a) => Err(crate::HerdError::ActionOutOfRange { env, action: a, n }),
+        Action::Continuous(_) => Err(crate::HerdError::ActionKind {
+            env,
+            expected: "discrete",
+            got: "continuous",
+        }),
+    }
+}
+
+/// Checks a one-component continuous action (length and finiteness) and returns it unclipped.
+pub(crate) fn scalar_continuous_action(env: &'static str, action: Action<'_>) -> Result<f32> {
+    match action {
+        Action::Continuous([a]) if a.is_finite() => Ok(*a),
+        Action::Continuous([a]) => Err(crate::HerdError::NonFiniteAction { env, index: 0, value: *a }),
+        Action::Continuous(a) => Err(crate::HerdError::ActionLength { env, expected: 1, got: a.len() }),
+        Action::Discrete(_) => Err(crate::HerdError::ActionKind {
+            env,
+            expected: "continuous",
+            got: "discrete",
+        }),
+    }
+}
+
+/// Checks the length of a state given to `set_state`.
+pub(crate) fn check_state_len(
+    env: &'static str,
+    state: &[f64],
+    expected: usize,
+    layout: &'static str,
+) -> Result<()> {
+    if state.len() == expected {
+        Ok(())
+    } else {
+        Err(crate::HerdError::StateLength { env, expected, got: state.len(), layout })
+    }
+}

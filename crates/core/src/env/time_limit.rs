@@ -1,0 +1,75 @@
+//! Gymnasium's `TimeLimit` wrapper: truncation after a fixed number of steps.
+
+use super::{Action, Env, StepOutcome};
+use crate::{Result, Space};
+
+/// Wraps an environment so that the step that reaches `max_episode_steps` reports
+/// `truncated = true` (whether or not it also terminated), as Gymnasium's `TimeLimit` does.
+#[derive(Debug, Clone)]
+pub struct TimeLimit<E> {
+    inner: E,
+    max_episode_steps: u32,
+    elapsed: u32,
+}
+
+impl<E: Env> TimeLimit<E> {
+    /// Wraps `inner` with a limit of `max_episode_steps` steps per episode.
+    pub fn new(inner: E, max_episode_steps: u32) -> Self {
+        Self { inner, max_episode_steps, elapsed: 0 }
+    }
+
+    /// Steps taken in the current episode.
+    pub fn elapsed_steps(&self) -> u32 {
+        self.elapsed
+    }
+
+    /// The wrapped environment.
+    pub fn inner(&self) -> &E {
+        &self.inner
+    }
+
+    /// The wrapped environment, mutably (Gymnasium's `env.unwrapped`).
+    pub fn inner_mut(&mut self) -> &mut E {
+        &mut self.inner
+    }
+}
+
+impl<E: Env> Env for TimeLimit<E> {
+    fn id(&self) -> &'static str {
+        self.inner.id()
+    }
+    fn observation_space(&self) -> Space {
+        self.inner.observation_space()
+    }
+    fn action_space(&self) -> Space {
+        self.inner.action_space()
+    }
+    fn obs_dim(&self) -> usize {
+        self.inner.obs_dim()
+    }
+    fn max_episode_steps(&self) -> Option<u32> {
+        Some(self.max_episode_steps)
+    }
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
+        self.elapsed = 0;
+        self.inner.reset_into(seed, obs);
+    }
+    #[inline]
+    fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome> {
+        let mut outcome = self.inner.step_into(action, obs)?;
+        self.elapsed += 1;
+        if self.elapsed >= self.max_episode_steps {
+            outcome.truncated = true;
+        }
+        Ok(outcome)
+    }
+    fn observe_into(&self, obs: &mut [f32]) {
+        self.inner.observe_into(obs)
+    }
+    fn state(&self) -> Vec<f64> {
+        self.inner.state()
+    }
+    fn set_state(&mut self, state: &[f64]) -> Result<()> {
+        self.inner.set_state(state)
+    }
+}

@@ -1,0 +1,67 @@
+//! herd-core's one error type. Every variant names the operation (or environment) that failed
+//! and the values or shapes involved, so a message is actionable without a debugger.
+
+use thiserror::Error;
+
+/// Everything herd-core can fail with.
+#[derive(Debug, Error)]
+pub enum HerdError {
+    /// `make` was asked for an environment id that is not registered.
+    #[error("unknown environment id {id:?}; registered ids: {known}")]
+    UnknownEnv { id: String, known: String },
+
+    /// A discrete action outside `0..n`.
+    #[error("{env}: action {action} is outside the action space Discrete({n})")]
+    ActionOutOfRange { env: &'static str, action: i64, n: usize },
+
+    /// A continuous action (or a batch of them) of the wrong length.
+    #[error("{env}: expected an action of length {expected}, got {got}")]
+    ActionLength { env: &'static str, expected: usize, got: usize },
+
+    /// A discrete action given to a continuous environment or the other way round.
+    #[error("{env}: the action space is {expected} but a {got} action was given")]
+    ActionKind { env: &'static str, expected: &'static str, got: &'static str },
+
+    /// A NaN or infinite continuous action component.
+    #[error("{env}: action component {index} is not finite ({value})")]
+    NonFiniteAction { env: &'static str, index: usize, value: f32 },
+
+    /// `set_state` with the wrong number of components.
+    #[error("{env}: a state has {expected} components ({layout}), got {got}")]
+    StateLength { env: &'static str, expected: usize, got: usize, layout: &'static str },
+
+    /// Inputs of an operation whose shapes do not agree.
+    #[error("{op}: shape mismatch: {detail}")]
+    Shape { op: &'static str, detail: String },
+
+    /// A parameter outside its allowed range (a discount above 1, a negative clip, ...).
+    #[error("{op}: invalid parameter {name} = {value}: {allowed}")]
+    InvalidParameter { op: &'static str, name: &'static str, value: String, allowed: &'static str },
+
+    /// A saved policy, optimiser or normaliser that does not match what loads it.
+    #[error("{path}: {detail}")]
+    Format { path: String, detail: String },
+
+    /// File system errors, with the path.
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+
+    /// An error from Candle's tensor operations.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// `Result` with [`HerdError`].
+pub type Result<T, E = HerdError> = std::result::Result<T, E>;
+
+impl HerdError {
+    /// A [`HerdError::Shape`] for `op`.
+    pub fn shape(op: &'static str, detail: impl Into<String>) -> Self {
+        HerdError::Shape { op, detail: detail.into() }
+    }
+
+    /// A [`HerdError::Format`] for the file at `path`.
+    pub fn format(path: impl Into<String>, detail: impl Into<String>) -> Self {
+        HerdError::Format { path: path.into(), detail: detail.into() }
+    }
+}

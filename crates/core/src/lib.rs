@@ -1,0 +1,24 @@
+//! herd-core: everything herd's actors and learner share.
+//!
+//! - [`env`]: Gymnasium environments with exact dynamics, and [`VecEnv`] to step many at once.
+//! - Advantage maths as pure functions over time-major batches: [`vtrace`], [`gae`],
+//!   [`nstep`], and the PPO loss in [`ppo_loss`].
+//! - Candle policies ([`policy`]), their safetensors format, the optimiser ([`optim`]),
+//!   learning-rate schedules and running normalisers.
+
+pub mod env;
+pub mod error;
+pub mod gae;
+pub mod nstep;
+pub mod normalizer;
+pub mod optim;
+pub mod policy;
+pub mod ppo_loss;
+pub mod spaces;
+pub mod vec_env;
+pub mod vtrace;
+
+pub use env::{Action, Env, StepOutcome, make};
+pub use error::{HerdError, Result};
+pub use spaces::Space;
+pub use vec_env::VecEnv;

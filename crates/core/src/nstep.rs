@@ -1,0 +1,226 @@
+//! n-step returns for replay learners (Ape-X, Rainbow), over one time-major `[T][B]`
+//! rollout.
+//!
+//! For every transition t this computes what a replay buffer needs to store the tuple
+//! `(s_t, a_t, R_t, γ_t^boot, s_{t+k})` and what the learner needs to form the target
+//! `R_t + γ_t^boot · V(s_{t+k})` later with its (target) network: the bootstrap value itself
+//! is not an input, because a replay learner evaluates it at learning time.
+
+use num_traits::Float;
+
+use crate::{HerdError, Result};
+
+const OP: &str = "nstep";
+
+/// Parameters of [`nstep`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NStepParams {
+    /// n, the most rewards summed per transition (≥ 1).
+    pub n: usize,
+    /// γ, the discount, in [0, 1].
+    pub gamma: f64,
+}
+
+impl Default for NStepParams {
+    /// n = 3 and γ = 0.99, as in Rainbow (Hessel et al. 2018, table 1) and Ape-X (Horgan et
+    /// al. 2018).
+    fn default() -> Self {
+        NStepParams { n: 3, gamma: 0.99 }
+    }
+}
+
+/// One time-major rollout for [`nstep`]: element `(t, b)` is at index `t * B + b`.
+#[derive(Debug, Clone, Copy)]
+pub struct NStepInput<'a, F> {
+    /// `[T][B]`: r_t, the reward of the transition s_t → s_{t+1}.
+    pub rewards: &'a [F],
+    /// `[T][B]`: step t reached a terminal state; nothing after it is bootstrapped.
+    pub terminated: &'a [bool],
+    /// `[T][B]`: step t hit a time limit; the episode ends, but its final observation is
+    /// bootstrapped (unless the step also terminated).
+    pub truncated: &'a [bool],
+    /// T, the number of time steps.
+    pub t: usize,
+    /// B, the number of environments.
+    pub b: usize,
+}
+
+/// The outputs of [`nstep`], `[T][B]` row-major like the inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NStepOutput<F> {
+    /// R_t = Σ_{i<k} γ^i r_{t+i}, the discounted rewards of the k steps used (no bootstrap).
+    pub returns: Vec<F>,
+    /// γ^k, or 0 where step t+k−1 terminated: what multiplies the bootstrap value.
+    pub bootstrap_discounts: Vec<F>,
+    /// k in 1..=n: the bootstrap observation s_{t+k} is the observation that followed step
+    /// t+k−1 of the same environment, that is the final observation where that step
+    /// truncated, x_T where t+k = T, and otherwise the stored observation of step t+k.
+    pub bootstrap_offsets: Vec<usize>,
+}
+
+impl<F: Float> NStepOutput<F> {
+    /// Zeroed buffers for a `[t][b]` rollout, to be reused across calls.
+    pub fn zeros(t: usize, b: usize) -> Self {
+        NStepOutput {
+            returns: vec![F::zero(); t * b],
+            bootstrap_discounts: vec![F::zero(); t * b],
+            bootstrap_offsets: vec![0; t * b],
+        }
+    }
+
+    /// The full targets `R_t + γ_t^boot · V(s_{t+k})` into `targets` (`[T][B]`), given
+    /// `next_values[t][b]` = V(observation that followed step t): V(s_{t+1}) inside an
+    /// episode, V(final observation) where step t truncated, V(x_T) on the last row. Entries
+    /// where step t terminated are never used (they may hold anything, NaN included).
+    ///
+    /// Errors: [`HerdError::Shape`] if `next_values` or `targets` is not as long as
+    /// `returns`, or `b` does not divide it.
+    pub fn targets_into(&self, next_values: &[F], b: usize, targets: &mut [F]) -> Result<()> {
+        let n = self.returns.len();
+        if next_values.len() != n || targets.len() != n || (b == 0 && n != 0) || (b != 0 && n % b != 0)
+        {
+            return Err(HerdError::shape(
+                "nstep targets",
+                format!(
+                    "returns has {n} elements, next_values {}, targets {}, B = {b}",
+                    next_values.len(),
+                    targets.len()
+                ),
+            ));
+        }
+        let parts = self.returns.iter().zip(&self.bootstrap_discounts).zip(&self.bootstrap_offsets);
+        for (i, (out, ((&ret, &disc), &k))) in targets.iter_mut().zip(parts).enumerate() {
+            *out = if disc == F::zero() {
+                ret
+            } else {
+                // Step t+k−1 of the same column: k rows below this one.
+                match next_values.get(i + (k - 1) * b) {
+                    Some(&v) => ret + disc * v,
+                    None => {
+                        return Err(HerdError::shape(
+                            "nstep targets",
+                            format!("element {i} bootstraps {k} steps ahead, past the rollout"),
+                        ));
+                    }
+                }
+            };
+        }
+        Ok(())
+    }
+}
+
+/// n-step returns (Sutton & Barto 2018, eq. 7.1; as used by Ape-X and Rainbow), written into
+/// `out`, cut at episode ends and at the end of the rollout.
+///
+/// For each step t, with k the number of steps used:
+///
+/// ```text
+/// k     = min(n, T − t, 1 + steps until the episode ends)   (the ending step is included)
+/// R_t   = Σ_{i=0}^{k−1} γ^i r_{t+i}
+/// G_t   = R_t + γ^k (1 − terminated_{t+k−1}) V(s_{t+k})
+/// ```
+///
+/// and `out` receives R_t, γ^k (1 − terminated_{t+k−1}) and k; see
+/// [`NStepOutput::targets_into`] for G_t.
+///
+/// Time-index convention: step t is the transition s_t → s_{t+1} with reward r_t;
+/// `terminated[t]` or `truncated[t]` means the episode ended with step t (terminated wins
+/// when both are set). After a truncation s_{t+k} is the final observation of the episode,
+/// which herd's `VecEnv` reports separately, not the reset observation stored at t+k.
+/// Transitions in the last n−1 rows use fewer steps and bootstrap from x_T.
+///
+/// Errors: [`HerdError::Shape`] if a slice or buffer length disagrees with `t`, `b`;
+/// [`HerdError::InvalidParameter`] for n = 0 or γ outside [0, 1].
+pub fn nstep<F: Float>(input: &NStepInput<'_, F>, params: &NStepParams, out: &mut NStepOutput<F>) -> Result<()> {
+    let (t, b) = (input.t, input.b);
+    check_shapes(input, out)?;
+    if params.n == 0 {
+        return Err(HerdError::InvalidParameter {
+            op: OP,
+            name: "n",
+            value: "0".into(),
+            allowed: "n ≥ 1",
+        });
+    }
+    let gamma: F = match F::from(params.gamma) {
+        Some(g) if (0.0..=1.0).contains(&params.gamma) => g,
+        _ => {
+            return Err(HerdError::InvalidParameter {
+                op: OP,
+                name: "gamma",
+                value: params.gamma.to_string(),
+                allowed: "0 ≤ γ ≤ 1",
+            });
+        }
+    };
+    let row = |s: usize| s * b..(s + 1) * b;
+    for s in 0..t {
+        let ret = &mut out.returns[row(s)];
+        let disc = &mut out.bootstrap_discounts[row(s)];
+        let k_out = &mut out.bootstrap_offsets[row(s)];
+        // Every column starts with one step. A column is still extending at lookahead k iff
+        // its count equals k and the last step it took did not end the episode; all columns
+        // of a row advance together, so each pass is a vectorisable loop over b.
+        ret.copy_from_slice(&input.rewards[row(s)]);
+        disc.fill(gamma);
+        k_out.fill(1);
+        let k_max = params.n.min(t - s);
+        let mut g_k = gamma; // γ^k
+        for k in 1..k_max {
+            let prev = row(s + k - 1);
+            let (term, trunc) = (&input.terminated[prev.clone()], &input.truncated[prev]);
+            let r = &input.rewards[row(s + k)];
+            for j in 0..b {
+                if k_out[j] == k {
+                    if term[j] {
+                        disc[j] = F::zero();
+                    } else if !trunc[j] {
+                        ret[j] = ret[j] + g_k * r[j];
+                        k_out[j] = k + 1;
+                        disc[j] = g_k * gamma;
+                    }
+                }
+            }
+            g_k = g_k * gamma;
+        }
+        // Columns that used all k_max steps have not yet checked their last step.
+        let term = &input.terminated[row(s + k_max - 1)];
+        for j in 0..b {
+            if k_out[j] == k_max && term[j] {
+                disc[j] = F::zero();
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Allocating convenience over [`nstep`].
+pub fn nstep_alloc<F: Float>(input: &NStepInput<'_, F>, params: &NStepParams) -> Result<NStepOutput<F>> {
+    let mut out = NStepOutput::zeros(input.t, input.b);
+    nstep(input, params, &mut out)?;
+    Ok(out)
+}
+
+fn check_shapes<F>(input: &NStepInput<'_, F>, out: &NStepOutput<F>) -> Result<()> {
+    let (t, b) = (input.t, input.b);
+    let n = t
+        .checked_mul(b)
+        .ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
+    let tb = [
+        ("rewards", input.rewards.len()),
+        ("terminated", input.terminated.len()),
+        ("truncated", input.truncated.len()),
+        ("out.returns", out.returns.len()),
+        ("out.bootstrap_discounts", out.bootstrap_discounts.len()),
+        ("out.bootstrap_offsets", out.bootstrap_offsets.len()),
+    ];
+    for (name, len) in tb {
+        if len != n {
+            return Err(HerdError::shape(
+                OP,
+                format!("{name} has {len} elements, expected T·B = {t}·{b} = {n}"),
+            ));
+        }
+    }
+    Ok(())
+}

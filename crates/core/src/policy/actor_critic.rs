@@ -1,0 +1,351 @@
+//! The actor-critic MLP used by IMPALA and PPO: a categorical head for `Discrete` actions, a
+//! diagonal Gaussian with a state-independent log-std for `Box` actions, and a value head.
+//!
+//! Defaults follow CleanRL's `ppo.py` / `ppo_continuous_action.py`: separate 64-64 tanh
+//! networks for actor and critic, orthogonal init with gain √2 for hidden layers, 0.01 for the
+//! policy output and 1 for the value output, zero biases, log-std initialised to 0. A shared
+//! torso (IMPALA style, one trunk and two heads) is an option.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::distributions::{
+    categorical_entropy, categorical_log_prob, gaussian_entropy, gaussian_log_prob, sample_categorical,
+    sample_gaussian,
+};
+use super::mlp::{Activation, Mlp, MlpInit};
+use super::params::{FileHeader, ParamStore, decode, expect_format, read_file, write_atomic};
+use super::with_f32_slice;
+use crate::normalizer::RunningMeanStd;
+use crate::{HerdError, Result, Space};
+
+/// File format name of a saved actor-critic.
+pub const POLICY_FORMAT: &str = "herd-policy";
+/// Its version; bump when the layout of names or metadata changes.
+pub const POLICY_FORMAT_VERSION: u32 = 1;
+
+/// The architecture of an [`ActorCritic`]; saved in every policy file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySpec {
+    /// Length of a (flattened) observation.
+    pub obs_dim: usize,
+    /// The action space: `Discrete` gives a categorical head, `Box` a Gaussian.
+    pub action_space: Space,
+    /// Hidden layer widths (CleanRL: `[64, 64]`).
+    pub hidden: Vec<usize>,
+    /// Hidden nonlinearity (CleanRL: tanh).
+    pub activation: Activation,
+    /// One trunk feeding both heads instead of separate actor and critic networks.
+    pub shared_torso: bool,
+    /// Initial log standard deviation of a Gaussian policy (CleanRL: 0).
+    pub init_log_std: f32,
+}
+
+impl PolicySpec {
+    /// CleanRL's architecture for the given spaces.
+    pub fn new(obs_dim: usize, action_space: Space) -> Self {
+        Self {
+            obs_dim,
+            action_space,
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            shared_torso: false,
+            init_log_std: 0.0,
+        }
+    }
+
+    /// Width of the policy head: `n` logits or `d` means.
+    pub fn head_dim(&self) -> usize {
+        match &self.action_space {
+            Space::Discrete { n } => *n,
+            s @ Space::Box { .. } => s.flat_dim(),
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |name, value: String, allowed| {
+            Err(HerdError::InvalidParameter { op: "PolicySpec", name, value, allowed })
+        };
+        if self.obs_dim == 0 {
+            return bad("obs_dim", "0".into(), "at least 1");
+        }
+        if self.head_dim() == 0 {
+            return bad("action_space", self.action_space.to_string(), "a non-empty space");
+        }
+        if self.hidden.contains(&0) {
+            return bad("hidden", format!("{:?}", self.hidden), "widths of at least 1");
+        }
+        if self.shared_torso && self.hidden.is_empty() {
+            return bad("hidden", "[]".into(), "at least one layer with a shared torso");
+        }
+        Ok(())
+    }
+}
+
+/// What one forward pass gives: the policy head and the value.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// `[B, n]` logits (discrete) or `[B, d]` means (continuous).
+    pub head: Tensor,
+    /// `[B]` state values.
+    pub value: Tensor,
+}
+
+/// Reusable buffers for [`ActorCritic::act`]: after the first call of a given batch size,
+/// acting does not grow them.
+#[derive(Debug, Clone, Default)]
+pub struct ActBatch {
+    /// `[B]` discrete actions (empty for continuous policies).
+    pub discrete: Vec<i64>,
+    /// `[B × d]` continuous actions, unclipped (empty for discrete policies).
+    pub continuous: Vec<f32>,
+    /// `[B]` log-probabilities of the chosen actions under the policy that chose them.
+    pub log_probs: Vec<f32>,
+    /// `[B]` value estimates.
+    pub values: Vec<f32>,
+    /// `[B × head_dim]` raw policy-head outputs (logits or means).
+    pub head: Vec<f32>,
+    /// Normalised observations, when the policy normalises.
+    scratch: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+enum Body {
+    Separate { actor: Mlp, critic: Mlp },
+    Shared { torso: Mlp, pi: Mlp, v: Mlp },
+}
+
+/// An actor-critic policy.
+#[derive(Debug, Clone)]
+pub struct ActorCritic {
+    spec: PolicySpec,
+    params: ParamStore,
+    body: Body,
+    log_std: Option<Tensor>,
+    /// Observation statistics applied before every forward pass by [`ActorCritic::act`], and
+    /// saved with the weights.
+    pub obs_norm: Option<RunningMeanStd>,
+    /// Return statistics used to scale rewards, saved with the weights.
+    pub reward_norm: Option<RunningMeanStd>,
+}
+
+impl ActorCritic {
+    /// A freshly initialised policy; `seed` fixes the initial weights.
+    pub fn new(spec: PolicySpec, seed: u64) -> Result<Self> {
+        spec.validate()?;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut params = ParamStore::new();
+        let root2 = std::f64::consts::SQRT_2;
+        let k = spec.head_dim();
+        let act = spec.activation;
+        let body = if spec.shared_torso {
+            let mut sizes = vec![spec.obs_dim];
+            sizes.extend(&spec.hidden);
+            let h = *sizes.last().unwrap_or(&spec.obs_dim);
+            let torso = Mlp::new(
+                &mut params,
+                MlpInit { prefix: "torso", sizes: &sizes, activation: act, hidden_gain: root2, out_gain: root2, activate_last: true },
+                &mut rng,
+            )?;
+            let pi = Mlp::new(
+                &mut params,
+                MlpInit { prefix: "pi", sizes: &[h, k], activation: act, hidden_gain: root2, out_gain: 0.01, activate_last: false },
+                &mut rng,
+            )?;
+            let v = Mlp::new(
+                &mut params,
+                MlpInit { prefix: "v", sizes: &[h, 1], activation: act, hidden_gain: root2, out_gain: 1.0, activate_last: false },
+                &mut rng,
+            )?;
+            Body::Shared { torso, pi, v }
+        } else {
+            let sizes = |out| {
+                let mut s = vec![spec.obs_dim];
+                s.extend(&spec.hidden);
+                s.push(out);
+                s
+            };
+            let (a_sizes, c_sizes) = (sizes(k), sizes(1));
+            let actor = Mlp::new(
+                &mut params,
+                MlpInit { prefix: "actor", sizes: &a_sizes, activation: act, hidden_gain: root2, out_gain: 0.01, activate_last: false },
+                &mut rng,
+            )?;
+            let critic = Mlp::new(
+                &mut params,
+                MlpInit { prefix: "critic", sizes: &c_sizes, activation: act, hidden_gain: root2, out_gain: 1.0, activate_last: false },
+                &mut rng,
+            )?;
+            Body::Separate { actor, critic }
+        };
+        let log_std = if spec.action_space.is_continuous() {
+            Some(params.add("log_std", vec![spec.init_log_std; k], &[k])?)
+        } else {
+            None
+        };
+        Ok(Self { spec, params, body, log_std, obs_norm: None, reward_norm: None })
+    }
+
+    /// The architecture.
+    pub fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    /// The trainable parameters.
+    pub fn params(&self) -> &ParamStore {
+        &self.params
+    }
+
+    /// The Gaussian log-std parameter `[d]` (continuous policies only).
+    pub fn log_std(&self) -> Option<&Tensor> {
+        self.log_std.as_ref()
+    }
+
+    /// Policy head and value for observations `[B, obs_dim]` (already normalised).
+    pub fn forward(&self, obs: &Tensor) -> Result<PolicyOutput> {
+        let (head, value) = match &self.body {
+            Body::Separate { actor, critic } => (actor.forward(obs)?, critic.forward(obs)?),
+            Body::Shared { torso, pi, v } => {
+                let h = torso.forward(obs)?;
+                (pi.forward(&h)?, v.forward(&h)?)
+            }
+        };
+        Ok(PolicyOutput { head, value: value.squeeze(1)? })
+    }
+
+    /// State values `[B]` only.
+    pub fn value(&self, obs: &Tensor) -> Result<Tensor> {
+        match &self.body {
+            Body::Separate { critic, .. } => Ok(critic.forward(obs)?.squeeze(1)?),
+            Body::Shared { .. } => Ok(self.forward(obs)?.value),
+        }
+    }
+
+    /// `log π(a|s)` `[B]` of `actions` (`[B]` indices or `[B, d]` floats) given a head output.
+    pub fn log_prob(&self, head: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        match &self.log_std {
+            None => categorical_log_prob(head, actions),
+            Some(ls) => gaussian_log_prob(head, ls, actions),
+        }
+    }
+
+    /// Per-sample entropy `[B]` given a head output.
+    pub fn entropy(&self, head: &Tensor) -> Result<Tensor> {
+        match &self.log_std {
+            None => categorical_entropy(head),
+            Some(ls) => gaussian_entropy(ls, head.dim(0)?),
+        }
+    }
+
+    /// Chooses actions for a row-major `[B × obs_dim]` batch of raw observations with one
+    /// batched forward pass: samples (or takes the mode, with `deterministic`) and records
+    /// log-probabilities, values and head outputs in `out`.
+    pub fn act<R: Rng + ?Sized>(&self, obs: &[f32], rng: &mut R, deterministic: bool, out: &mut ActBatch) -> Result<()> {
+        let d = self.spec.obs_dim;
+        if obs.is_empty() || obs.len() % d != 0 {
+            return Err(HerdError::shape(
+                "ActorCritic::act",
+                format!("{} observation values are not whole rows of obs_dim {d}", obs.len()),
+            ));
+        }
+        let b = obs.len() / d;
+        let input = match &self.obs_norm {
+            Some(norm) => {
+                out.scratch.clear();
+                out.scratch.extend_from_slice(obs);
+                norm.normalize_in_place(&mut out.scratch);
+                Tensor::from_slice(&out.scratch, (b, d), &Device::Cpu)?
+            }
+            None => Tensor::from_slice(obs, (b, d), &Device::Cpu)?,
+        };
+        let PolicyOutput { head, value } = self.forward(&input)?;
+        let k = self.spec.head_dim();
+        out.head.clear();
+        with_f32_slice(&head, |h| out.head.extend_from_slice(h))?;
+        out.values.clear();
+        with_f32_slice(&value, |v| out.values.extend_from_slice(v))?;
+        out.log_probs.clear();
+        match &self.log_std {
+            None => {
+                out.discrete.clear();
+                for row in out.head.chunks_exact(k) {
+                    let (a, lp) = sample_categorical(row, rng, deterministic);
+                    out.discrete.push(a as i64);
+                    out.log_probs.push(lp);
+                }
+            }
+            Some(ls) => {
+                let log_std = ls.to_vec1::<f32>()?;
+                out.continuous.resize(b * k, 0.0);
+                for (row, a) in out.head.chunks_exact(k).zip(out.continuous.chunks_exact_mut(k)) {
+                    out.log_probs.push(sample_gaussian(row, &log_std, rng, deterministic, a));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The policy as safetensors bytes: parameters, normaliser statistics and a header with
+    /// the format version and the architecture.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let header = FileHeader {
+            format: POLICY_FORMAT.into(),
+            format_version: POLICY_FORMAT_VERSION,
+            spec: serde_json::to_value(&self.spec)
+                .map_err(|e| HerdError::format(POLICY_FORMAT, format!("cannot encode spec: {e}")))?,
+        };
+        let mut extra = Vec::new();
+        if let Some(n) = &self.obs_norm {
+            extra.extend(n.to_tensors("obs_norm")?);
+        }
+        if let Some(n) = &self.reward_norm {
+            extra.extend(n.to_tensors("reward_norm")?);
+        }
+        self.params.to_bytes(&header, &extra)
+    }
+
+    /// Rebuilds a policy from [`ActorCritic::to_bytes`] output; `source` names it in errors.
+    pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self> {
+        let (header, _) = decode(bytes, source)?;
+        expect_format(&header, POLICY_FORMAT, POLICY_FORMAT_VERSION, source)?;
+        let spec: PolicySpec = serde_json::from_value(header.spec)
+            .map_err(|e| HerdError::format(source, format!("invalid policy spec: {e}")))?;
+        let mut policy = Self::new(spec, 0)?;
+        policy.load_weights(bytes, source)?;
+        Ok(policy)
+    }
+
+    /// Overwrites this policy's weights and normalisers from saved bytes, which must have been
+    /// written by a policy of exactly the same architecture.
+    pub fn load_weights(&mut self, bytes: &[u8], source: &str) -> Result<()> {
+        let (header, _) = decode(bytes, source)?;
+        expect_format(&header, POLICY_FORMAT, POLICY_FORMAT_VERSION, source)?;
+        let spec: PolicySpec = serde_json::from_value(header.spec)
+            .map_err(|e| HerdError::format(source, format!("invalid policy spec: {e}")))?;
+        if spec != self.spec {
+            return Err(HerdError::format(
+                source,
+                format!("architecture {spec:?} does not match this policy's {:?}", self.spec),
+            ));
+        }
+        let (_, extra): (_, HashMap<String, Tensor>) = self.params.load_bytes(bytes, source)?;
+        self.obs_norm = RunningMeanStd::from_tensors(&extra, "obs_norm", source)?;
+        self.reward_norm = RunningMeanStd::from_tensors(&extra, "reward_norm", source)?;
+        Ok(())
+    }
+
+    /// Saves to `path` atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        write_atomic(path, &self.to_bytes()?)
+    }
+
+    /// Loads a policy saved by [`ActorCritic::save`].
+    pub fn load(path: &Path) -> Result<Self> {
+        Self::from_bytes(&read_file(path)?, &path.display().to_string())
+    }
+}

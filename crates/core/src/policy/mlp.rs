@@ -1,0 +1,89 @@
+//! A multilayer perceptron built from candle-nn `Linear` layers with orthogonal init.
+
+use candle_core::{Module, Tensor};
+use candle_nn::Linear;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::init::orthogonal;
+use super::params::ParamStore;
+use crate::Result;
+
+/// Hidden-layer nonlinearity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// CleanRL's and SB3's default for PPO on classic control.
+    #[default]
+    Tanh,
+    /// The usual choice for Q-networks.
+    Relu,
+}
+
+impl Activation {
+    fn apply(self, x: &Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Activation::Tanh => x.tanh()?,
+            Activation::Relu => x.relu()?,
+        })
+    }
+}
+
+/// `sizes[0] → sizes[1] → … → sizes[k]`, the nonlinearity after every layer but (unless
+/// `activate_last`) the last.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    activation: Activation,
+    activate_last: bool,
+}
+
+/// How to build one [`Mlp`].
+#[derive(Debug, Clone, Copy)]
+pub struct MlpInit<'a> {
+    /// Parameter name prefix: layer `i` is `{prefix}.{i}.weight` / `.bias`.
+    pub prefix: &'a str,
+    /// Layer widths, input first.
+    pub sizes: &'a [usize],
+    /// Nonlinearity.
+    pub activation: Activation,
+    /// Orthogonal gain of all but the last layer (CleanRL: √2).
+    pub hidden_gain: f64,
+    /// Orthogonal gain of the last layer (CleanRL: 0.01 for a policy, 1 for a value).
+    pub out_gain: f64,
+    /// Apply the nonlinearity after the last layer too (for a shared torso).
+    pub activate_last: bool,
+}
+
+impl Mlp {
+    /// Creates the layers, registering their parameters in `params`; biases start at 0.
+    pub fn new<R: Rng + ?Sized>(params: &mut ParamStore, init: MlpInit<'_>, rng: &mut R) -> Result<Self> {
+        let mut layers = Vec::with_capacity(init.sizes.len().saturating_sub(1));
+        let last = init.sizes.len().saturating_sub(2);
+        for (i, w) in init.sizes.windows(2).enumerate() {
+            let (fan_in, fan_out) = (w[0], w[1]);
+            let gain = if i == last { init.out_gain } else { init.hidden_gain };
+            let weight = params.add(
+                format!("{}.{i}.weight", init.prefix),
+                orthogonal(rng, fan_out, fan_in, gain),
+                &[fan_out, fan_in],
+            )?;
+            let bias = params.add(format!("{}.{i}.bias", init.prefix), vec![0.0; fan_out], &[fan_out])?;
+            layers.push(Linear::new(weight, Some(bias)));
+        }
+        Ok(Self { layers, activation: init.activation, activate_last: init.activate_last })
+    }
+
+    /// Applies the network to a `[batch × in]` tensor.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        let n = self.layers.len();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i + 1 < n || self.activate_last {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+}

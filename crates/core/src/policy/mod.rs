@@ -1,0 +1,44 @@
+//! Candle policies: the actor-critic MLP ([`ActorCritic`]) for IMPALA and PPO, the Q-network
+//! ([`QNetwork`]) for the DQN family, their distributions, initialisation and file format.
+
+pub mod actor_critic;
+pub mod distributions;
+pub mod init;
+pub mod mlp;
+pub mod params;
+pub mod qnet;
+
+pub use actor_critic::{ActBatch, ActorCritic, PolicyOutput, PolicySpec};
+pub use mlp::{Activation, Mlp, MlpInit};
+pub use params::{FileHeader, ParamStore};
+pub use qnet::{QNetSpec, QNetwork};
+
+use candle_core::{DType, Storage, Tensor};
+
+use crate::{HerdError, Result};
+
+/// Runs `f` on the f32 contents of a CPU tensor without copying them (after making the
+/// tensor contiguous, which is free when it already is).
+pub fn with_f32_slice<T>(t: &Tensor, f: impl FnOnce(&[f32]) -> T) -> Result<T> {
+    let t = if t.dtype() == DType::F32 { t.contiguous()? } else { t.to_dtype(DType::F32)?.contiguous()? };
+    let (storage, layout) = t.storage_and_layout();
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| HerdError::shape("with_f32_slice", format!("non-contiguous layout {layout:?}")))?;
+    match &*storage {
+        Storage::Cpu(cpu) => Ok(f(&cpu.as_slice::<f32>()?[start..end])),
+        _ => Err(HerdError::shape("with_f32_slice", "tensor is not on the CPU")),
+    }
+}
+
+/// Sets the number of threads Candle's CPU matrix multiplications use (it reads
+/// `RAYON_NUM_THREADS` on every call). Small networks are fastest on one thread: measured
+/// here, a batch-1 forward takes ~5 µs on one thread and ~75 µs when it may use two.
+///
+/// # Safety
+/// It changes the process environment: call it at the start of `main`, before any other
+/// thread exists (no other thread may read or write the environment concurrently).
+pub unsafe fn set_matmul_threads(n: usize) {
+    // SAFETY: upheld by the caller, as documented above.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string()) }
+}

@@ -1,0 +1,213 @@
+//! Named trainable parameters and their safetensors file format.
+//!
+//! A [`ParamStore`] keeps every trainable tensor under a stable dotted name
+//! (`actor.0.weight`, …) in sorted order, so that optimiser state, checkpoints and weight
+//! broadcasts line up by name. Files carry one metadata entry, `herd`, whose value is the
+//! canonical JSON of a [`FileHeader`] (the format, its version and the architecture), so that
+//! the same parameters always serialise to the same bytes.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::Path;
+
+use candle_core::safetensors::Load;
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::{HerdError, Result};
+
+/// The metadata key of herd's files.
+const META_KEY: &str = "herd";
+
+/// What every herd safetensors file says about itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FileHeader {
+    /// What the file holds: `"herd-policy"`, `"herd-qnet"`, `"herd-optimizer"`, ….
+    pub format: String,
+    /// Version of that format; a reader refuses versions it does not know.
+    pub format_version: u32,
+    /// The architecture or hyperparameters, as JSON (a `PolicySpec`, `QNetSpec`, …).
+    pub spec: serde_json::Value,
+}
+
+/// Trainable parameters by name.
+#[derive(Debug, Clone, Default)]
+pub struct ParamStore {
+    vars: BTreeMap<String, Var>,
+}
+
+impl ParamStore {
+    /// An empty store.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a parameter initialised from `data` (row-major, f32) with `shape`.
+    pub fn add(&mut self, name: impl Into<String>, data: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
+        let var = Var::from_vec(data, shape, &Device::Cpu)?;
+        let t = var.as_tensor().clone();
+        self.vars.insert(name.into(), var);
+        Ok(t)
+    }
+
+    /// Parameters in name order.
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &Var)> {
+        self.vars.iter().map(|(k, v)| (k.as_str(), v))
+    }
+
+    /// The parameter called `name`.
+    pub fn get(&self, name: &str) -> Option<&Var> {
+        self.vars.get(name)
+    }
+
+    /// Number of parameter tensors.
+    pub fn len(&self) -> usize {
+        self.vars.len()
+    }
+
+    /// Whether the store holds no parameters.
+    pub fn is_empty(&self) -> bool {
+        self.vars.is_empty()
+    }
+
+    /// Total number of scalars.
+    pub fn num_scalars(&self) -> usize {
+        self.vars.values().map(|v| v.elem_count()).sum()
+    }
+
+    /// Copies every parameter of `other` into this store's parameters of the same name and
+    /// shape (a target network update, or receiving broadcast weights).
+    pub fn copy_from(&self, other: &ParamStore) -> Result<()> {
+        self.check_same_layout(other, "ParamStore::copy_from")?;
+        for (name, v) in &self.vars {
+            v.set(other.vars[name].as_tensor())?;
+        }
+        Ok(())
+    }
+
+    /// Polyak averaging: `self ← (1 − τ)·self + τ·other`, parameter by parameter.
+    pub fn polyak_from(&self, other: &ParamStore, tau: f64) -> Result<()> {
+        self.check_same_layout(other, "ParamStore::polyak_from")?;
+        for (name, v) in &self.vars {
+            let mixed = ((v.as_tensor() * (1.0 - tau))? + (other.vars[name].as_tensor() * tau)?)?;
+            v.set(&mixed)?;
+        }
+        Ok(())
+    }
+
+    fn check_same_layout(&self, other: &ParamStore, op: &'static str) -> Result<()> {
+        let mine: Vec<_> = self.vars.iter().map(|(k, v)| (k, v.dims().to_vec())).collect();
+        let theirs: Vec<_> = other.vars.iter().map(|(k, v)| (k, v.dims().to_vec())).collect();
+        if mine != theirs {
+            return Err(HerdError::shape(op, format!("parameters {mine:?} vs {theirs:?}")));
+        }
+        Ok(())
+    }
+
+    /// Serialises the parameters plus `extra` tensors (normaliser statistics, …) with a header.
+    pub fn to_bytes(&self, header: &FileHeader, extra: &[(String, Tensor)]) -> Result<Vec<u8>> {
+        let mut tensors: Vec<(String, Tensor)> =
+            self.vars.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        tensors.extend(extra.iter().cloned());
+        encode(header, tensors)
+    }
+
+    /// Overwrites every parameter from `bytes`, which must hold exactly the same names and
+    /// shapes; returns the file's header and the tensors that are not parameters.
+    pub fn load_bytes(&self, bytes: &[u8], source: &str) -> Result<(FileHeader, HashMap<String, Tensor>)> {
+        let (header, mut tensors) = decode(bytes, source)?;
+        for (name, var) in &self.vars {
+            let t = tensors
+                .remove(name)
+                .ok_or_else(|| HerdError::format(source, format!("missing parameter {name:?}")))?;
+            if t.dims() != var.dims() {
+                return Err(HerdError::format(
+                    source,
+                    format!("parameter {name:?} has shape {:?}, expected {:?}", t.dims(), var.dims()),
+                ));
+            }
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        Ok((header, tensors))
+    }
+}
+
+/// Encodes named tensors with a header as safetensors bytes (tensors sorted by name).
+pub fn encode(header: &FileHeader, mut tensors: Vec<(String, Tensor)>) -> Result<Vec<u8>> {
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    let json = serde_json::to_string(header)
+        .map_err(|e| HerdError::format(&header.format, format!("cannot encode header: {e}")))?;
+    let meta = HashMap::from([(META_KEY.to_string(), json)]);
+    safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(meta))
+        .map_err(|e| HerdError::format(&header.format, format!("cannot serialise: {e}")))
+}
+
+/// Decodes safetensors bytes written by [`encode`] into its header and tensors.
+pub fn decode(bytes: &[u8], source: &str) -> Result<(FileHeader, HashMap<String, Tensor>)> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| HerdError::format(source, format!("not a safetensors file: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| HerdError::format(source, format!("unreadable header: {e}")))?;
+    let json = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or_else(|| HerdError::format(source, "no herd metadata: not a file written by herd"))?;
+    let header: FileHeader = serde_json::from_str(json)
+        .map_err(|e| HerdError::format(source, format!("invalid herd metadata: {e}")))?;
+    let mut tensors = HashMap::new();
+    for (name, view) in st.tensors() {
+        tensors.insert(name, view.load(&Device::Cpu)?);
+    }
+    Ok((header, tensors))
+}
+
+/// Checks that a header is of the expected format and a known version.
+pub fn expect_format(header: &FileHeader, format: &str, version: u32, source: &str) -> Result<()> {
+    if header.format != format {
+        return Err(HerdError::format(
+            source,
+            format!("holds a {:?}, expected a {format:?}", header.format),
+        ));
+    }
+    if header.format_version != version {
+        return Err(HerdError::format(
+            source,
+            format!(
+                "{format} format version {} is not supported (this build reads version {version})",
+                header.format_version
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename,
+/// then fsync of the directory, so a crash leaves either the old file or the new one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let io = |source| HerdError::Io { path: path.display().to_string(), source };
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
+    std::fs::rename(&tmp, path).map_err(io)?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        // Persist the rename itself; not every file system supports syncing a directory.
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Reads a whole file, with its path in the error.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|source| HerdError::Io { path: path.display().to_string(), source })
+}
+
+/// A 1-D f32 tensor on the CPU (for extra tensors such as normaliser statistics).
+pub fn vector_f64(data: &[f64]) -> Result<Tensor> {
+    Ok(Tensor::from_slice(data, data.len(), &Device::Cpu)?.to_dtype(DType::F64)?)
+}

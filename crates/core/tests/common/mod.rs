@@ -1,0 +1,83 @@
+//! Shared by the reference-vector tests: where the vectors live and how to read them.
+//!
+//! The vectors come from `../shared/reference/` (independent implementations: rlax, SB3,
+//! CleanRL, Gymnasium 1.4.0; see that folder's README for the conventions). The directory is
+//! `$HERD_REFERENCE_DIR` when set, else `../shared/reference` relative to the repository root.
+//! A missing file is a test failure, never a skip: the tests must not pass vacuously.
+
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+/// Absolute tolerance for V-trace, GAE and PPO (the reference README's suggestion).
+pub const ABS_TOL: f64 = 1e-9;
+/// Relative tolerance, always used together with [`ABS_TOL`].
+pub const REL_TOL: f64 = 1e-9;
+
+/// The directory holding the reference JSON files.
+pub fn reference_dir() -> PathBuf {
+    match std::env::var_os("HERD_REFERENCE_DIR") {
+        Some(dir) => PathBuf::from(dir),
+        // CARGO_MANIFEST_DIR is crates/core; the repository root is two levels up.
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/reference"),
+    }
+}
+
+/// Reads and parses one reference file, panicking with the path if it is missing.
+pub fn load(file: &str) -> serde_json::Value {
+    let path = reference_dir().join(file);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!("reference file {} is missing or unreadable ({e}); set HERD_REFERENCE_DIR", path.display())
+    });
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: invalid JSON: {e}", path.display()))
+}
+
+/// `|got − want| ≤ ABS_TOL + REL_TOL·|want|`.
+pub fn close(got: f64, want: f64) -> bool {
+    (got - want).abs() <= ABS_TOL + REL_TOL * want.abs()
+}
+
+/// A JSON array of numbers as `Vec<f64>` (`null` becomes NaN).
+pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("expected an array, got {v}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap_or(f64::NAN))
+        .collect()
+}
+
+/// A JSON array of arrays of numbers, flattened row-major, with its row count.
+pub fn f64s_2d(v: &serde_json::Value) -> (Vec<f64>, usize) {
+    let rows = v.as_array().unwrap_or_else(|| panic!("expected an array of rows, got {v}"));
+    let mut out = Vec::new();
+    for r in rows {
+        out.extend(f64s(r));
+    }
+    (out, rows.len())
+}
+
+/// A JSON array of booleans.
+pub fn bools(v: &serde_json::Value) -> Vec<bool> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("expected an array, got {v}"))
+        .iter()
+        .map(|x| x.as_bool().unwrap_or_else(|| panic!("expected a bool, got {x}")))
+        .collect()
+}
+
+/// A JSON array of arrays of booleans, flattened row-major.
+pub fn bools_2d(v: &serde_json::Value) -> Vec<bool> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("expected an array of rows, got {v}"))
+        .iter()
+        .flat_map(bools)
+        .collect()
+}
+
+/// The list of cases in a reference file: either the top-level array or its `"cases"` field.
+pub fn cases(doc: &serde_json::Value) -> &Vec<serde_json::Value> {
+    doc.get("cases")
+        .and_then(|c| c.as_array())
+        .or_else(|| doc.as_array())
+        .unwrap_or_else(|| panic!("reference file has no `cases` array"))
+}
