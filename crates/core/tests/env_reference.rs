@@ -41,6 +41,134 @@ const REWARD_TOL: f64 = 0.0;
 /// How many mismatches are listed in a failure message.
 const MAX_REPORTED: usize = 20;
 
+/// The reference file with every number parsed correctly rounded.
+///
+/// serde_json's default float parser (without its `float_roundtrip` feature, which this
+/// workspace does not enable) is sometimes an ulp off — it reads `0.013925140450899175` as
+/// `0.013925140450899176` — and a bit-exact comparison sees that. So the text is walked once
+/// more and each number literal handed to `str::parse`, which rounds correctly.
+/// `common::load` runs first so that a missing or invalid file fails as in the other tests.
+fn load_exact(file: &str) -> Value {
+    common::load(file);
+    let path = common::reference_dir().join(file);
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{}: unreadable: {e}", path.display()));
+    let mut parser = ExactJson { text: &text, at: 0 };
+    let value = parser.value();
+    parser.skip_whitespace();
+    assert_eq!(
+        parser.at,
+        text.len(),
+        "{}: trailing characters",
+        path.display()
+    );
+    value
+}
+
+/// A minimal JSON reader for a document that serde_json has already validated.
+struct ExactJson<'a> {
+    text: &'a str,
+    at: usize,
+}
+
+impl ExactJson<'_> {
+    fn peek(&self) -> u8 {
+        *self
+            .text
+            .as_bytes()
+            .get(self.at)
+            .unwrap_or_else(|| panic!("unexpected end of JSON"))
+    }
+
+    fn skip_whitespace(&mut self) {
+        while self.at < self.text.len() && self.peek().is_ascii_whitespace() {
+            self.at += 1;
+        }
+    }
+
+    /// Consumes `c` (after whitespace) if it is next.
+    fn eat(&mut self, c: u8) -> bool {
+        self.skip_whitespace();
+        let found = self.peek() == c;
+        self.at += usize::from(found);
+        found
+    }
+
+    fn value(&mut self) -> Value {
+        self.skip_whitespace();
+        match self.peek() {
+            b'{' => {
+                self.at += 1;
+                let mut map = serde_json::Map::new();
+                if !self.eat(b'}') {
+                    loop {
+                        self.skip_whitespace();
+                        let key = self.string();
+                        assert!(self.eat(b':'), "JSON: expected ':' at byte {}", self.at);
+                        map.insert(key, self.value());
+                        if self.eat(b'}') {
+                            break;
+                        }
+                        assert!(self.eat(b','), "JSON: expected ',' at byte {}", self.at);
+                    }
+                }
+                Value::Object(map)
+            }
+            b'[' => {
+                self.at += 1;
+                let mut items = Vec::new();
+                if !self.eat(b']') {
+                    loop {
+                        items.push(self.value());
+                        if self.eat(b']') {
+                            break;
+                        }
+                        assert!(self.eat(b','), "JSON: expected ',' at byte {}", self.at);
+                    }
+                }
+                Value::Array(items)
+            }
+            b'"' => Value::String(self.string()),
+            _ => self.literal(),
+        }
+    }
+
+    /// A string literal, unescaped by serde_json (strings have no rounding to get wrong).
+    fn string(&mut self) -> String {
+        let start = self.at;
+        self.at += 1;
+        while self.peek() != b'"' {
+            self.at += if self.peek() == b'\\' { 2 } else { 1 };
+        }
+        self.at += 1;
+        serde_json::from_str(&self.text[start..self.at])
+            .unwrap_or_else(|e| panic!("JSON string at byte {start}: {e}"))
+    }
+
+    /// `true`, `false`, `null` or a number.
+    fn literal(&mut self) -> Value {
+        let start = self.at;
+        while self.at < self.text.len()
+            && matches!(self.peek(), b'a'..=b'z' | b'0'..=b'9' | b'-' | b'+' | b'.' | b'E')
+        {
+            self.at += 1;
+        }
+        match &self.text[start..self.at] {
+            "true" => Value::Bool(true),
+            "false" => Value::Bool(false),
+            "null" => Value::Null,
+            number => match number.parse::<i64>() {
+                Ok(int) => Value::from(int),
+                Err(_) => Value::from(
+                    number
+                        .parse::<f64>()
+                        .unwrap_or_else(|e| panic!("JSON number {number:?}: {e}")),
+                ),
+            },
+        }
+    }
+}
+
 /// The largest deviations seen over some steps, and the mismatches beyond tolerance.
 #[derive(Debug, Default)]
 struct Deviations {
@@ -263,7 +391,7 @@ fn continue_after_terminated_case(id: &str, case: &Value, ctx: &str) -> Deviatio
 
 #[test]
 fn every_reference_trajectory_matches_gymnasium() {
-    let doc = common::load(REFERENCE_FILE);
+    let doc = load_exact(REFERENCE_FILE);
     let envs = doc
         .get("envs")
         .and_then(Value::as_object)
@@ -367,7 +495,7 @@ fn parse_space(repr: &str) -> Space {
 
 #[test]
 fn spaces_and_time_limits_match_gymnasium() {
-    let doc = common::load(REFERENCE_FILE);
+    let doc = load_exact(REFERENCE_FILE);
     let envs = doc
         .get("envs")
         .and_then(Value::as_object)
@@ -538,21 +666,34 @@ fn pendulum_clips_the_torque_for_dynamics_and_cost() {
 
 #[test]
 fn mountain_car_continuous_clips_the_force_but_not_the_reward() {
-    // The force is clipped to [−1, 1]; the reward's −0.1·a² uses the action as given.
+    // Gymnasium's `min(max(a, -1.0), 1.0)` returns the Python float 1.0 for any a above 1, so
+    // all clipped actions move the car identically, while the reward's -0.1*a^2 uses a as
+    // given. (Clipped 1.5 and an exact float32 1.0 differ in the last bits of the velocity:
+    // the Python float computes in float64, the np.float32 in float32.)
     let mut a = MountainCarContinuous::new(3);
     let mut b = a.clone();
-    let (mut oa, mut ob) = ([0.0; 2], [0.0; 2]);
+    let mut exact_one = a.clone();
+    let (mut oa, mut ob, mut o1) = ([0.0; 2], [0.0; 2], [0.0; 2]);
     for _ in 0..20 {
         let ra = a
             .step_into(Action::Continuous(&[1.5]), &mut oa)
             .expect("finite");
         let rb = b
-            .step_into(Action::Continuous(&[1.0]), &mut ob)
+            .step_into(Action::Continuous(&[7.0]), &mut ob)
+            .expect("finite");
+        exact_one
+            .step_into(Action::Continuous(&[1.0]), &mut o1)
             .expect("finite");
         assert_eq!(oa, ob);
         assert_eq!(a.state(), b.state());
         assert_eq!(ra.reward, -(1.5f64 * 1.5) * 0.1);
-        assert_eq!(rb.reward, -0.1);
+        assert_eq!(rb.reward, -(7.0f64 * 7.0) * 0.1);
+        for (clipped, one) in oa.iter().zip(&o1) {
+            assert!(
+                (clipped - one).abs() < 1e-6,
+                "clipping to 1 moved the car elsewhere"
+            );
+        }
     }
 }
 
