@@ -34,7 +34,8 @@ impl Default for GaeParams {
 pub struct GaeInput<'a, F> {
     /// `[T][B]`: r_t, the reward of the transition s_t → s_{t+1}.
     pub rewards: &'a [F],
-    /// `[T][B]`: V(s_t).
+    /// `[T][B]`: V(s_t). Must be finite: across an episode end V(s_{t+1}) is multiplied by 0,
+    /// as in SB3, and a NaN or ±∞ would survive that.
     pub values: &'a [F],
     /// `[T][B]`: step t reached a terminal state. Nothing after it is bootstrapped.
     pub terminated: &'a [bool],
@@ -42,9 +43,10 @@ pub struct GaeInput<'a, F> {
     /// its final observation is bootstrapped through `terminal_values`.
     pub truncated: &'a [bool],
     /// `[T][B]`: V(final observation of the episode) where `truncated && !terminated`; other
-    /// entries are never read (they may hold anything, NaN included).
+    /// entries are ignored (they may hold anything, NaN included).
     pub terminal_values: &'a [F],
-    /// `[B]`: V(s_T), the value of the observation after the last step.
+    /// `[B]`: V(s_T), the value of the observation after the last step. Must be finite, like
+    /// `values`.
     pub last_value: &'a [F],
     /// T, the number of time steps.
     pub t: usize,
@@ -89,35 +91,13 @@ impl<F: Float> GaeOutput<F> {
 /// Errors: [`HerdError::Shape`] if a slice or buffer length disagrees with `t`, `b`;
 /// [`HerdError::InvalidParameter`] for γ or λ outside [0, 1].
 pub fn gae<F: Float>(input: &GaeInput<'_, F>, params: &GaeParams, out: &mut GaeOutput<F>) -> Result<()> {
-    let (t, b) = (input.t, input.b);
     let n = check_shapes(input, out)?;
     let gamma: F = unit(params.gamma, "gamma")?;
     let gl = gamma * unit(params.lambda, "lambda")?;
     if n == 0 {
         return Ok(());
     }
-    let GaeOutput { advantages, returns } = out;
-    let row = |s: usize| s * b..(s + 1) * b;
-    // Backward over time, vectorised over the contiguous environment dimension. The last row
-    // bootstraps from `last_value` with Â_T = 0, which the same kernel expresses by reading
-    // a zero "next advantage"; rows above read the row just written.
-    for s in (0..t).rev() {
-        let r = row(s);
-        let (adv, adv_next) = advantages.split_at_mut(r.end);
-        let next = if s + 1 < t {
-            Next::Row { values: &input.values[row(s + 1)], advantages: &adv_next[..b] }
-        } else {
-            Next::Last { values: input.last_value }
-        };
-        let rows = Rows {
-            rewards: &input.rewards[r.clone()],
-            values: &input.values[r.clone()],
-            terminated: &input.terminated[r.clone()],
-            truncated: &input.truncated[r.clone()],
-            terminal_values: &input.terminal_values[r.clone()],
-        };
-        gae_row(&rows, next, gamma, gl, &mut adv[r.clone()], &mut returns[r]);
-    }
+    simd_dispatch(input, Coeffs { gamma, gl }, &mut out.advantages, &mut out.returns);
     Ok(())
 }
 
@@ -128,62 +108,108 @@ pub fn gae_alloc<F: Float>(input: &GaeInput<'_, F>, params: &GaeParams) -> Resul
     Ok(out)
 }
 
-/// Row t of every `[T][B]` input.
-struct Rows<'r, F> {
-    rewards: &'r [F],
-    values: &'r [F],
-    terminated: &'r [bool],
-    truncated: &'r [bool],
-    terminal_values: &'r [F],
+/// γ and γλ in the working float type.
+#[derive(Clone, Copy)]
+struct Coeffs<F> {
+    gamma: F,
+    gl: F,
 }
 
-/// What row t bootstraps from: row t+1, or `last_value` (with Â_T = 0) for t = T−1.
-enum Next<'r, F> {
-    Row { values: &'r [F], advantages: &'r [F] },
-    Last { values: &'r [F] },
+/// Columns per block of the backward pass: one AVX2 register of f32 (two SSE ones).
+const LANES: usize = 8;
+/// Columns per block where the batch is wide: several independent recurrences in flight hide
+/// the latency of each, and a block reads whole cache lines of every row.
+const WIDE: usize = 32;
+
+/// Runs [`kernel`] compiled for AVX2 where the CPU has it, else for the baseline target.
+/// AVX2 doubles the vector width over x86-64's baseline SSE2; no FMA is enabled, so both
+/// paths round every operation identically and give bit-identical results.
+fn simd_dispatch<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: `kernel_avx2` only requires AVX2, and the CPU has it (checked just above).
+        unsafe { kernel_avx2(x, c, adv, ret) };
+        return;
+    }
+    kernel(x, c, adv, ret);
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn kernel_avx2<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
+    kernel(x, c, adv, ret);
+}
+
+/// The whole computation on shape-checked, non-empty buffers.
 #[inline(always)]
-fn gae_row<F: Float>(x: &Rows<'_, F>, next: Next<'_, F>, gamma: F, gl: F, adv: &mut [F], ret: &mut [F]) {
-    // Re-slicing everything to one length lets LLVM drop the bounds checks and vectorise.
-    let n = adv.len();
-    let (ret, r, v) = (&mut ret[..n], &x.rewards[..n], &x.values[..n]);
-    let (term, trunc, tv) = (&x.terminated[..n], &x.truncated[..n], &x.terminal_values[..n]);
-    // Selects rather than multiplications by (1 − d): an ignored terminal value (or a value
-    // after an episode end) that is NaN must not leak into the result.
-    match next {
-        Next::Row { values, advantages } => {
-            let (vn, an) = (&values[..n], &advantages[..n]);
-            for j in 0..n {
-                let done = term[j] | trunc[j];
-                let boot = trunc[j] & !term[j];
-                let r = r[j] + if boot { gamma * tv[j] } else { F::zero() };
-                let delta = r + if done { F::zero() } else { gamma * vn[j] } - v[j];
-                let a = delta + if done { F::zero() } else { gl * an[j] };
-                adv[j] = a;
-                ret[j] = a + v[j];
-            }
+fn kernel<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
+    // First, in one contiguous pass that vectorises, turn the flags into numbers: `ret`
+    // receives r'_t (the reward plus the time-limit bootstrap) and `adv` the mask 1 − d_t.
+    // The bootstrap is a select, not a product with the flag, so that a terminal value that
+    // is not meant to be used (NaN, say) cannot leak in; the backward pass below multiplies
+    // values by the mask, which is why they must be finite.
+    let flags = x.terminated.iter().zip(x.truncated);
+    let inputs = x.rewards.iter().zip(x.terminal_values).zip(flags);
+    for ((rp, nd), ((&r, &tv), (&term, &trunc))) in ret.iter_mut().zip(adv.iter_mut()).zip(inputs) {
+        let boot = c.gamma * tv;
+        *rp = r + if trunc & !term { boot } else { F::zero() };
+        *nd = if term | trunc { F::zero() } else { F::one() };
+    }
+    // Backward over time, one block of columns at a time, so that a block's running Â_{t+1}
+    // and V(s_{t+1}) stay in registers for the whole time loop (a row-at-a-time loop over
+    // short rows spends its time on per-row overhead instead).
+    let mut j = 0;
+    while j + WIDE <= x.b {
+        block::<F, WIDE>(x, c, j, adv, ret);
+        j += WIDE;
+    }
+    while j + LANES <= x.b {
+        block::<F, LANES>(x, c, j, adv, ret);
+        j += LANES;
+    }
+    for j in j..x.b {
+        block::<F, 1>(x, c, j, adv, ret);
+    }
+}
+
+/// Columns `j..j + W`, every time step. On entry `ret` holds r'_t and `adv` holds 1 − d_t.
+#[inline(always)]
+fn block<F: Float, const W: usize>(
+    x: &GaeInput<'_, F>,
+    c: Coeffs<F>,
+    j: usize,
+    adv: &mut [F],
+    ret: &mut [F],
+) {
+    let lanes = |row: &[F], i: usize| -> [F; W] {
+        let row = &row[i..i + W];
+        std::array::from_fn(|l| row[l])
+    };
+    // Â_T = 0, so the general step below is exact on the last row too (δ + 0 = δ).
+    let mut a_next = [F::zero(); W];
+    let mut v_next = lanes(x.last_value, j);
+    for s in (0..x.t).rev() {
+        let i = s * x.b + j;
+        let (r, nd, v) = (lanes(ret, i), lanes(adv, i), lanes(x.values, i));
+        let (adv, ret) = (&mut adv[i..i + W], &mut ret[i..i + W]);
+        for l in 0..W {
+            // SB3's form and order of operations. A multiplication by the mask, not a
+            // select: selects here kept LLVM from vectorising the 8-lane block (26 µs
+            // instead of 7 µs for f32 2048×8).
+            let delta = r[l] + c.gamma * v_next[l] * nd[l] - v[l];
+            a_next[l] = delta + c.gl * nd[l] * a_next[l];
+            adv[l] = a_next[l];
+            ret[l] = a_next[l] + v[l];
         }
-        Next::Last { values } => {
-            let vn = &values[..n];
-            for j in 0..n {
-                let done = term[j] | trunc[j];
-                let boot = trunc[j] & !term[j];
-                let r = r[j] + if boot { gamma * tv[j] } else { F::zero() };
-                let a = r + if done { F::zero() } else { gamma * vn[j] } - v[j];
-                adv[j] = a;
-                ret[j] = a + v[j];
-            }
-        }
+        v_next = v;
     }
 }
 
 /// Checks every length against `t`·`b`; returns `t`·`b`.
 fn check_shapes<F>(input: &GaeInput<'_, F>, out: &GaeOutput<F>) -> Result<usize> {
     let (t, b) = (input.t, input.b);
-    let n = t
-        .checked_mul(b)
-        .ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
+    let n =
+        t.checked_mul(b).ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
     let tb = [
         ("rewards", input.rewards.len()),
         ("values", input.values.len()),
@@ -212,10 +238,12 @@ fn check_shapes<F>(input: &GaeInput<'_, F>, out: &GaeOutput<F>) -> Result<usize>
 
 /// A parameter that must lie in [0, 1], converted to F.
 fn unit<F: Float>(x: f64, name: &'static str) -> Result<F> {
-    if (0.0..=1.0).contains(&x) {
-        if let Some(v) = F::from(x) {
-            return Ok(v);
+    match F::from(x) {
+        Some(v) if (0.0..=1.0).contains(&x) => Ok(v),
+        _ => {
+            Err(HerdError::InvalidParameter {
+                op: OP, name, value: x.to_string(), allowed: "0 ≤ value ≤ 1"
+            })
         }
     }
-    Err(HerdError::InvalidParameter { op: OP, name, value: x.to_string(), allowed: "0 ≤ value ≤ 1" })
 }

@@ -8,9 +8,10 @@
 
 pub mod env;
 pub mod error;
+mod fork_join;
 pub mod gae;
-pub mod nstep;
 pub mod normalizer;
+pub mod nstep;
 pub mod optim;
 pub mod policy;
 pub mod ppo_loss;
@@ -18,7 +19,14 @@ pub mod spaces;
 pub mod vec_env;
 pub mod vtrace;
 
-pub use env::{Action, Env, StepOutcome, make};
+pub use env::{Action, Env, EnvSpec, StepOutcome, make};
 pub use error::{HerdError, Result};
+pub use gae::{GaeInput, GaeOutput, GaeParams, gae};
+pub use normalizer::{RewardNormalizer, RunningMeanStd};
+pub use nstep::{NStepInput, NStepOutput, NStepParams, nstep};
+pub use optim::{LrSchedule, Optimizer, OptimizerKind};
+pub use policy::{ActBatch, ActorCritic, PolicySpec, QNetSpec, QNetwork};
+pub use ppo_loss::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};
 pub use spaces::Space;
-pub use vec_env::VecEnv;
+pub use vec_env::{Actions, EpisodeRecord, VecEnv};
+pub use vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};

@@ -44,7 +44,7 @@ impl RunningMeanStd {
     /// Merges a row-major `[n × dim]` batch.
     pub fn update(&mut self, batch: &[f32]) -> Result<()> {
         let d = self.dim();
-        if d == 0 || batch.len() % d != 0 {
+        if d == 0 || !batch.len().is_multiple_of(d) {
             return Err(HerdError::shape(
                 "RunningMeanStd::update",
                 format!("batch of {} values is not a whole number of rows of {d}", batch.len()),
@@ -71,7 +71,8 @@ impl RunningMeanStd {
     /// Merges batch moments (`mean`, population `var`, `count` samples).
     pub fn merge(&mut self, bmean: &[f64], bvar: &[f64], bcount: f64) {
         let tot = self.count + bcount;
-        for ((m, v), (&bm, &bv)) in self.mean.iter_mut().zip(self.var.iter_mut()).zip(bmean.iter().zip(bvar)) {
+        for ((m, v), (&bm, &bv)) in self.mean.iter_mut().zip(self.var.iter_mut()).zip(bmean.iter().zip(bvar))
+        {
             let delta = bm - *m;
             let m2 = *v * self.count + bv * bcount + delta * delta * self.count * bcount / tot;
             *m += delta * bcount / tot;

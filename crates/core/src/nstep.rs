@@ -77,8 +77,7 @@ impl<F: Float> NStepOutput<F> {
     /// `returns`, or `b` does not divide it.
     pub fn targets_into(&self, next_values: &[F], b: usize, targets: &mut [F]) -> Result<()> {
         let n = self.returns.len();
-        if next_values.len() != n || targets.len() != n || (b == 0 && n != 0) || (b != 0 && n % b != 0)
-        {
+        if next_values.len() != n || targets.len() != n || !n.is_multiple_of(b) {
             return Err(HerdError::shape(
                 "nstep targets",
                 format!(
@@ -93,13 +92,15 @@ impl<F: Float> NStepOutput<F> {
             *out = if disc == F::zero() {
                 ret
             } else {
-                // Step t+k−1 of the same column: k rows below this one.
-                match next_values.get(i + (k - 1) * b) {
+                // Step t+k−1 of the same column, k − 1 rows below this one. Checked: the
+                // offsets are a public field, and a bad one must be an error, not a panic.
+                let at = k.checked_sub(1).and_then(|m| m.checked_mul(b)).and_then(|o| o.checked_add(i));
+                match at.and_then(|at| next_values.get(at)) {
                     Some(&v) => ret + disc * v,
                     None => {
                         return Err(HerdError::shape(
                             "nstep targets",
-                            format!("element {i} bootstraps {k} steps ahead, past the rollout"),
+                            format!("element {i} has bootstrap offset {k}, outside 1..=T−t"),
                         ));
                     }
                 }
@@ -131,16 +132,15 @@ impl<F: Float> NStepOutput<F> {
 ///
 /// Errors: [`HerdError::Shape`] if a slice or buffer length disagrees with `t`, `b`;
 /// [`HerdError::InvalidParameter`] for n = 0 or γ outside [0, 1].
-pub fn nstep<F: Float>(input: &NStepInput<'_, F>, params: &NStepParams, out: &mut NStepOutput<F>) -> Result<()> {
+pub fn nstep<F: Float>(
+    input: &NStepInput<'_, F>,
+    params: &NStepParams,
+    out: &mut NStepOutput<F>,
+) -> Result<()> {
     let (t, b) = (input.t, input.b);
     check_shapes(input, out)?;
     if params.n == 0 {
-        return Err(HerdError::InvalidParameter {
-            op: OP,
-            name: "n",
-            value: "0".into(),
-            allowed: "n ≥ 1",
-        });
+        return Err(HerdError::InvalidParameter { op: OP, name: "n", value: "0".into(), allowed: "n ≥ 1" });
     }
     let gamma: F = match F::from(params.gamma) {
         Some(g) if (0.0..=1.0).contains(&params.gamma) => g,
@@ -153,43 +153,28 @@ pub fn nstep<F: Float>(input: &NStepInput<'_, F>, params: &NStepParams, out: &mu
             });
         }
     };
-    let row = |s: usize| s * b..(s + 1) * b;
-    for s in 0..t {
-        let ret = &mut out.returns[row(s)];
-        let disc = &mut out.bootstrap_discounts[row(s)];
-        let k_out = &mut out.bootstrap_offsets[row(s)];
-        // Every column starts with one step. A column is still extending at lookahead k iff
-        // its count equals k and the last step it took did not end the episode; all columns
-        // of a row advance together, so each pass is a vectorisable loop over b.
-        ret.copy_from_slice(&input.rewards[row(s)]);
-        disc.fill(gamma);
-        k_out.fill(1);
-        let k_max = params.n.min(t - s);
-        let mut g_k = gamma; // γ^k
-        for k in 1..k_max {
-            let prev = row(s + k - 1);
-            let (term, trunc) = (&input.terminated[prev.clone()], &input.truncated[prev]);
-            let r = &input.rewards[row(s + k)];
-            for j in 0..b {
-                if k_out[j] == k {
-                    if term[j] {
-                        disc[j] = F::zero();
-                    } else if !trunc[j] {
-                        ret[j] = ret[j] + g_k * r[j];
-                        k_out[j] = k + 1;
-                        disc[j] = g_k * gamma;
-                    }
-                }
-            }
-            g_k = g_k * gamma;
-        }
-        // Columns that used all k_max steps have not yet checked their last step.
-        let term = &input.terminated[row(s + k_max - 1)];
-        for j in 0..b {
-            if k_out[j] == k_max && term[j] {
-                disc[j] = F::zero();
+    // One scalar walk per transition, O(T·B·n): n is small and episode ends are rare, so the
+    // early exit predicts well. Row-vectorised versions with per-lane masks measured slower
+    // (60–100 µs against 50 µs for f32 2048×8, n = 3).
+    let NStepOutput { returns, bootstrap_discounts, bootstrap_offsets } = out;
+    let outs = returns.iter_mut().zip(bootstrap_discounts.iter_mut()).zip(bootstrap_offsets.iter_mut());
+    for (i, ((ret, disc), offset)) in outs.enumerate() {
+        let s = i / b;
+        let steps = params.n.min(t - s);
+        let (mut sum, mut g, mut k) = (F::zero(), F::one(), 0);
+        let mut terminal = false;
+        for idx in (i..).step_by(b).take(steps) {
+            sum = sum + g * input.rewards[idx];
+            g = g * gamma;
+            k += 1;
+            if input.terminated[idx] || input.truncated[idx] {
+                terminal = input.terminated[idx];
+                break;
             }
         }
+        *ret = sum;
+        *disc = if terminal { F::zero() } else { g };
+        *offset = k;
     }
     Ok(())
 }
@@ -203,9 +188,8 @@ pub fn nstep_alloc<F: Float>(input: &NStepInput<'_, F>, params: &NStepParams) ->
 
 fn check_shapes<F>(input: &NStepInput<'_, F>, out: &NStepOutput<F>) -> Result<()> {
     let (t, b) = (input.t, input.b);
-    let n = t
-        .checked_mul(b)
-        .ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
+    let n =
+        t.checked_mul(b).ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
     let tb = [
         ("rewards", input.rewards.len()),
         ("terminated", input.terminated.len()),

@@ -54,17 +54,18 @@ impl OptimizerKind {
             Err(HerdError::InvalidParameter { op: "optimizer", name, value: value.to_string(), allowed })
         };
         match *self {
-            OptimizerKind::Adam { beta1, beta2, eps, weight_decay } | OptimizerKind::AdamW { beta1, beta2, eps, weight_decay } => {
+            OptimizerKind::Adam { beta1, beta2, eps, weight_decay }
+            | OptimizerKind::AdamW { beta1, beta2, eps, weight_decay } => {
                 if !(0.0..1.0).contains(&beta1) {
                     return bad("beta1", beta1, "in [0, 1)");
                 }
                 if !(0.0..1.0).contains(&beta2) {
                     return bad("beta2", beta2, "in [0, 1)");
                 }
-                if !(eps > 0.0) {
+                if eps.is_nan() || eps <= 0.0 {
                     return bad("eps", eps, "> 0");
                 }
-                if !(weight_decay >= 0.0) {
+                if weight_decay.is_nan() || weight_decay < 0.0 {
                     return bad("weight_decay", weight_decay, ">= 0");
                 }
             }
@@ -72,7 +73,7 @@ impl OptimizerKind {
                 if !(0.0..1.0).contains(&alpha) {
                     return bad("alpha", alpha, "in [0, 1)");
                 }
-                if !(eps > 0.0) {
+                if eps.is_nan() || eps <= 0.0 {
                     return bad("eps", eps, "> 0");
                 }
             }
@@ -120,10 +121,26 @@ impl Optimizer {
         let zeros = |first: bool| {
             store
                 .iter()
-                .map(|(k, v)| (k.to_string(), if first && kind.second_moment_only() { Vec::new() } else { vec![0.0; v.elem_count()] }))
+                .map(|(k, v)| {
+                    (
+                        k.to_string(),
+                        if first && kind.second_moment_only() {
+                            Vec::new()
+                        } else {
+                            vec![0.0; v.elem_count()]
+                        },
+                    )
+                })
                 .collect()
         };
-        Ok(Self { kind, step: 0, m: zeros(true), v: zeros(false), scratch_theta: Vec::new(), scratch_grads: Vec::new() })
+        Ok(Self {
+            kind,
+            step: 0,
+            m: zeros(true),
+            v: zeros(false),
+            scratch_theta: Vec::new(),
+            scratch_grads: Vec::new(),
+        })
     }
 
     /// The update rule.
@@ -140,9 +157,20 @@ impl Optimizer {
     /// `loss.backward()`), first scaling all gradients so that their global L2 norm is at most
     /// `max_grad_norm`, as `torch.nn.utils.clip_grad_norm_`. Parameters without a gradient are
     /// left alone (their state does not advance), as in PyTorch.
-    pub fn step(&mut self, store: &ParamStore, grads: &GradStore, lr: f64, max_grad_norm: Option<f64>) -> Result<StepStats> {
+    pub fn step(
+        &mut self,
+        store: &ParamStore,
+        grads: &GradStore,
+        lr: f64,
+        max_grad_norm: Option<f64>,
+    ) -> Result<StepStats> {
         if !(lr >= 0.0 && lr.is_finite()) {
-            return Err(HerdError::InvalidParameter { op: "Optimizer::step", name: "lr", value: lr.to_string(), allowed: "finite and >= 0" });
+            return Err(HerdError::InvalidParameter {
+                op: "Optimizer::step",
+                name: "lr",
+                value: lr.to_string(),
+                allowed: "finite and >= 0",
+            });
         }
         // Gather the gradients once: needed for the global norm before any update.
         let mut present = Vec::with_capacity(store.len());
@@ -154,7 +182,14 @@ impl Optimizer {
                 buf.clear();
                 with_f32_slice(g, |s| buf.extend_from_slice(s))?;
                 if buf.len() != var.elem_count() {
-                    return Err(HerdError::shape("Optimizer::step", format!("gradient of {name} has {} values for {} parameters", buf.len(), var.elem_count())));
+                    return Err(HerdError::shape(
+                        "Optimizer::step",
+                        format!(
+                            "gradient of {name} has {} values for {} parameters",
+                            buf.len(),
+                            var.elem_count()
+                        ),
+                    ));
                 }
                 sq += buf.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
                 present.push(i);
@@ -183,16 +218,22 @@ impl Optimizer {
             self.scratch_theta.clear();
             with_f32_slice(var.as_tensor(), |s| self.scratch_theta.extend_from_slice(s))?;
             let theta = &mut self.scratch_theta;
-            let v = self.v.get_mut(name).ok_or_else(|| HerdError::shape("Optimizer::step", format!("no state for parameter {name}")))?;
+            let v = self.v.get_mut(name).ok_or_else(|| {
+                HerdError::shape("Optimizer::step", format!("no state for parameter {name}"))
+            })?;
             match self.kind {
-                OptimizerKind::Adam { beta1, beta2, eps, weight_decay } | OptimizerKind::AdamW { beta1, beta2, eps, weight_decay } => {
+                OptimizerKind::Adam { beta1, beta2, eps, weight_decay }
+                | OptimizerKind::AdamW { beta1, beta2, eps, weight_decay } => {
                     let decoupled = matches!(self.kind, OptimizerKind::AdamW { .. });
-                    let m = self.m.get_mut(name).ok_or_else(|| HerdError::shape("Optimizer::step", format!("no state for parameter {name}")))?;
+                    let m = self.m.get_mut(name).ok_or_else(|| {
+                        HerdError::shape("Optimizer::step", format!("no state for parameter {name}"))
+                    })?;
                     let bc1 = 1.0 - beta1.powi(t);
                     let bc2_sqrt = (1.0 - beta2.powi(t)).sqrt();
                     let step_size = (lr / bc1) as f32;
                     let (b1, b2, eps, wd) = (beta1 as f32, beta2 as f32, eps as f32, weight_decay as f32);
-                    let (inv_bc2, decay, scale) = ((1.0 / bc2_sqrt) as f32, (1.0 - lr * weight_decay) as f32, scale as f32);
+                    let (inv_bc2, decay, scale) =
+                        ((1.0 / bc2_sqrt) as f32, (1.0 - lr * weight_decay) as f32, scale as f32);
                     for (((th, &gr), mi), vi) in theta.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
                         let mut gr = gr * scale;
                         if decoupled {
@@ -223,12 +264,16 @@ impl Optimizer {
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let spec = serde_json::to_value(SavedSpec { kind: self.kind, step: self.step })
             .map_err(|e| HerdError::format(OPTIMIZER_FORMAT, e.to_string()))?;
-        let header = FileHeader { format: OPTIMIZER_FORMAT.into(), format_version: OPTIMIZER_FORMAT_VERSION, spec };
+        let header =
+            FileHeader { format: OPTIMIZER_FORMAT.into(), format_version: OPTIMIZER_FORMAT_VERSION, spec };
         let mut tensors = Vec::new();
         for (prefix, map) in [("m", &self.m), ("v", &self.v)] {
             for (name, buf) in map {
                 if !buf.is_empty() {
-                    tensors.push((format!("{prefix}.{name}"), Tensor::from_slice(buf.as_slice(), buf.len(), &Device::Cpu)?));
+                    tensors.push((
+                        format!("{prefix}.{name}"),
+                        Tensor::from_slice(buf.as_slice(), buf.len(), &Device::Cpu)?,
+                    ));
                 }
             }
         }
@@ -246,7 +291,14 @@ impl Optimizer {
         opt.step = saved.step;
         let expected = store.len() * if saved.kind.second_moment_only() { 1 } else { 2 };
         if tensors.len() != expected {
-            return Err(HerdError::format(source, format!("holds {} state tensors, expected {expected} for {} parameters", tensors.len(), store.len())));
+            return Err(HerdError::format(
+                source,
+                format!(
+                    "holds {} state tensors, expected {expected} for {} parameters",
+                    tensors.len(),
+                    store.len()
+                ),
+            ));
         }
         for (prefix, map) in [("m", &mut opt.m), ("v", &mut opt.v)] {
             for (name, buf) in map.iter_mut() {
@@ -254,10 +306,15 @@ impl Optimizer {
                     continue;
                 }
                 let key = format!("{prefix}.{name}");
-                let t = tensors.get(&key).ok_or_else(|| HerdError::format(source, format!("missing optimizer state {key:?}")))?;
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| HerdError::format(source, format!("missing optimizer state {key:?}")))?;
                 let data = t.to_vec1::<f32>()?;
                 if data.len() != buf.len() {
-                    return Err(HerdError::format(source, format!("{key:?} has {} values, the parameter {}", data.len(), buf.len())));
+                    return Err(HerdError::format(
+                        source,
+                        format!("{key:?} has {} values, the parameter {}", data.len(), buf.len()),
+                    ));
                 }
                 *buf = data;
             }

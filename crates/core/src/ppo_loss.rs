@@ -158,8 +158,12 @@ pub fn ppo_loss(input: &PpoLossInput<'_>, params: &PpoLossParams) -> Result<PpoL
     };
 
     let entropy_loss = input.entropy.mean_all()?;
-    let loss = ((&policy_loss - (&entropy_loss * params.ent_coef)?)?
-        + (&value_loss * params.vf_coef)?)?;
+    // The coefficients multiply as rank-0 tensors, not through `affine`: Candle's backprop
+    // prunes an `affine` by 0, which would leave a Var with no gradient at all when
+    // `ent_coef` or `vf_coef` is 0 instead of a zero gradient.
+    let coef = |c: f64| Tensor::new(c, input.entropy.device())?.to_dtype(entropy_loss.dtype());
+    let loss = ((&policy_loss - (&entropy_loss * coef(params.ent_coef)?)?)?
+        + (&value_loss * coef(params.vf_coef)?)?)?;
 
     Ok(PpoLossOutput {
         loss,

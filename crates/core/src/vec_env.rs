@@ -13,13 +13,12 @@
 //! count. With `threads > 1` and enough environments, contiguous chunks of environments are
 //! stepped in parallel on a dedicated rayon pool. A step never allocates.
 
-use rayon::prelude::*;
-
 use crate::env::{Action, Env, GymEnv, make};
+use crate::fork_join::ForkJoin;
 use crate::{HerdError, Result, Space};
 
-/// Fewer environments than this per thread are stepped on the calling thread: below it,
-/// waking the pool costs more than it saves.
+/// Fewer environments than this per thread are all stepped on the calling thread: below it,
+/// the fork and join cost more than they save.
 const MIN_ENVS_PER_THREAD: usize = 64;
 
 /// One batch of actions for all N environments.
@@ -78,17 +77,15 @@ pub struct VecEnv<E: Env = GymEnv> {
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     completed: Vec<EpisodeRecord>,
-    pool: Option<rayon::ThreadPool>,
-    threads: usize,
+    /// Workers for `threads > 1` (the calling thread steps the first chunk itself).
+    pool: Option<ForkJoin>,
 }
 
 impl VecEnv<GymEnv> {
     /// `n` copies of the registered environment `id`, seeded `seed, seed + 1, …`, stepped on
     /// `threads` threads, and reset.
     pub fn make(id: &str, n: usize, seed: u64, threads: usize) -> Result<Self> {
-        let envs = (0..n)
-            .map(|i| make(id, seed.wrapping_add(i as u64)))
-            .collect::<Result<Vec<_>>>()?;
+        let envs = (0..n).map(|i| make(id, seed.wrapping_add(i as u64))).collect::<Result<Vec<_>>>()?;
         Self::new(envs, seed, threads)
     }
 }
@@ -121,18 +118,12 @@ impl<E: Env> VecEnv<E> {
         }
         let n = envs.len();
         let pool = if threads > 1 {
-            Some(
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .thread_name(|i| format!("herd-vecenv-{i}"))
-                    .build()
-                    .map_err(|e| HerdError::InvalidParameter {
-                        op: "VecEnv::new",
-                        name: "threads",
-                        value: format!("{threads} ({e})"),
-                        allowed: "a thread count the OS can start",
-                    })?,
-            )
+            Some(ForkJoin::new(threads - 1, "herd-vecenv").map_err(|e| HerdError::InvalidParameter {
+                op: "VecEnv::new",
+                name: "threads",
+                value: format!("{threads} ({e})"),
+                allowed: "a thread count the OS can start",
+            })?)
         } else {
             None
         };
@@ -151,7 +142,6 @@ impl<E: Env> VecEnv<E> {
             truncated: vec![false; n],
             completed: Vec::with_capacity(n),
             pool,
-            threads,
         };
         venv.reset(seed);
         Ok(venv)
@@ -179,30 +169,39 @@ impl<E: Env> VecEnv<E> {
         let n = self.slots.len();
         self.validate(actions)?;
         let d = self.obs_dim;
-        let chunk_envs = if self.pool.is_some() && n >= MIN_ENVS_PER_THREAD * 2 {
-            n.div_ceil(self.threads)
-        } else {
-            n
+        let chunk_envs = match &self.pool {
+            Some(pool) if n >= MIN_ENVS_PER_THREAD * pool.parts() => n.div_ceil(pool.parts()),
+            _ => n,
         };
         let act_dim = self.action_space.flat_dim();
         match &self.pool {
-            Some(pool) if chunk_envs < n => pool.install(|| {
-                (
-                    self.slots.par_chunks_mut(chunk_envs),
-                    self.obs.par_chunks_mut(chunk_envs * d),
-                    self.final_obs.par_chunks_mut(chunk_envs * d),
-                    self.rewards.par_chunks_mut(chunk_envs),
-                    self.terminated.par_chunks_mut(chunk_envs),
-                    self.truncated.par_chunks_mut(chunk_envs),
-                )
-                    .into_par_iter()
-                    .enumerate()
-                    .try_for_each(|(c, (slots, obs, final_obs, rewards, terminated, truncated))| {
-                        let start = c * chunk_envs;
-                        let chunk = Chunk { slots, obs, final_obs, rewards, terminated, truncated };
-                        step_chunk(chunk, slice_actions(actions, start, act_dim), d, act_dim)
-                    })
-            })?,
+            Some(pool) if chunk_envs < n => {
+                let chunk_envs = n.div_ceil(pool.parts());
+                let base = RawBuffers {
+                    slots: self.slots.as_mut_ptr(),
+                    obs: self.obs.as_mut_ptr(),
+                    final_obs: self.final_obs.as_mut_ptr(),
+                    rewards: self.rewards.as_mut_ptr(),
+                    terminated: self.terminated.as_mut_ptr(),
+                    truncated: self.truncated.as_mut_ptr(),
+                };
+                let first_error = std::sync::Mutex::new(None);
+                pool.run(&|part| {
+                    let start = (part * chunk_envs).min(n);
+                    let end = ((part + 1) * chunk_envs).min(n);
+                    // SAFETY: parts cover disjoint ranges of environments, and `run` returns
+                    // only when every part is done, while `self` stays mutably borrowed.
+                    let chunk = unsafe { base.chunk(start, end, d) };
+                    if let Err(e) = step_chunk(chunk, slice_actions(actions, start, act_dim), d, act_dim)
+                        && let Ok(mut slot) = first_error.lock()
+                    {
+                        slot.get_or_insert(e);
+                    }
+                });
+                if let Some(e) = first_error.into_inner().ok().flatten() {
+                    return Err(e);
+                }
+            }
             _ => step_chunk(
                 Chunk {
                     slots: &mut self.slots,
@@ -313,6 +312,40 @@ impl<E: Env> VecEnv<E> {
     /// Environment `i`, for inspection.
     pub fn env(&self, i: usize) -> &E {
         &self.slots[i].env
+    }
+}
+
+/// Base pointers of every per-environment buffer, for handing disjoint ranges to workers.
+struct RawBuffers<E> {
+    slots: *mut Slot<E>,
+    obs: *mut f32,
+    final_obs: *mut f32,
+    rewards: *mut f32,
+    terminated: *mut bool,
+    truncated: *mut bool,
+}
+
+// SAFETY: used only to build chunks over disjoint ranges, one per thread (see `chunk`).
+unsafe impl<E: Send> Sync for RawBuffers<E> {}
+
+impl<E> RawBuffers<E> {
+    /// The buffers of environments `start..end`.
+    ///
+    /// # Safety
+    /// `start..end` must lie within the buffers, and no other live chunk may overlap it.
+    unsafe fn chunk<'a>(&self, start: usize, end: usize, d: usize) -> Chunk<'a, E> {
+        let len = end - start;
+        // SAFETY: in bounds and unaliased, by the caller's contract.
+        unsafe {
+            Chunk {
+                slots: std::slice::from_raw_parts_mut(self.slots.add(start), len),
+                obs: std::slice::from_raw_parts_mut(self.obs.add(start * d), len * d),
+                final_obs: std::slice::from_raw_parts_mut(self.final_obs.add(start * d), len * d),
+                rewards: std::slice::from_raw_parts_mut(self.rewards.add(start), len),
+                terminated: std::slice::from_raw_parts_mut(self.terminated.add(start), len),
+                truncated: std::slice::from_raw_parts_mut(self.truncated.add(start), len),
+            }
+        }
     }
 }
 

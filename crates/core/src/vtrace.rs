@@ -95,14 +95,38 @@ impl<F: Float> VTraceOutput<F> {
     }
 }
 
-/// Floats the advantage kernels run on. `fast_exp` is the exponential used for the importance
-/// weights: for `f32` a polynomial that LLVM vectorises (the std `expf` is an opaque libm call
-/// that keeps the whole pass scalar); for `f64` the std `exp`, so that float64 results are
-/// as exact as the reference implementations.
-pub trait AdvFloat: Float {
-    /// e^self. For `f32`: within 2 ulp of the true value for normal results; results below
-    /// `f32::MIN_POSITIVE` flush to 0, results above `f32::MAX` are +∞, NaN stays NaN.
+/// Floats the V-trace kernel runs on (`f32` and `f64`; the trait is sealed). `fast_exp` is
+/// the exponential of the importance weights: for `f32` a polynomial that LLVM vectorises
+/// (the std `expf` is an opaque libm call that keeps the whole pass scalar); for `f64` the
+/// std `exp`, so that float64 results are as exact as the reference implementations.
+pub trait AdvFloat: Float + sealed::ExpKernel {
+    /// e^self. For `f32`: within about 1 ulp for −87.3 ≤ x ≤ 88.3; smaller inputs give 0
+    /// (so exp(−∞) = 0), larger ones saturate at e^88.3 ≈ 2.2e38; NaN stays NaN.
     fn fast_exp(self) -> Self;
+}
+
+mod sealed {
+    /// The exponential with fused multiply-adds, for code compiled with FMA enabled
+    /// (elsewhere `mul_add` is a libm call). Crate-private, which also seals [`AdvFloat`].
+    ///
+    /// [`AdvFloat`]: super::AdvFloat
+    pub trait ExpKernel: Sized {
+        fn exp_fma(self) -> Self;
+    }
+
+    impl ExpKernel for f64 {
+        #[inline(always)]
+        fn exp_fma(self) -> Self {
+            self.exp()
+        }
+    }
+
+    impl ExpKernel for f32 {
+        #[inline(always)]
+        fn exp_fma(self) -> Self {
+            super::exp_f32::<true>(self)
+        }
+    }
 }
 
 impl AdvFloat for f64 {
@@ -113,52 +137,58 @@ impl AdvFloat for f64 {
 }
 
 impl AdvFloat for f32 {
-    /// Cephes' `expf`: e^x = 2^n · e^r with n = round(x·log2 e) and |r| ≤ ln2/2, e^r from a
-    /// degree-6 polynomial. Written with compares/selects and bit casts only (no `round`,
-    /// no branches) so that a loop of it vectorises on baseline x86-64 (SSE2).
     #[inline(always)]
     fn fast_exp(self) -> Self {
-        // ln(f32::MIN_POSITIVE) and ln(f32::MAX), rounded inwards.
-        const LO: f32 = -87.336_55;
-        const HI: f32 = 88.722_83;
-        // Adding then subtracting 1.5·2^23 rounds to the nearest integer in the current
-        // (round-to-nearest) mode; the integer is also left in the low mantissa bits.
-        const ROUND: f32 = 12_582_912.0;
-        const LN2_HI: f32 = 0.693_359_4;
-        const LN2_LO: f32 = -2.121_944_4e-4;
-        let x = self;
-        let xc = if x < LO {
-            LO
-        } else if x > HI {
-            HI
-        } else {
-            x
-        };
-        let t = xc * std::f32::consts::LOG2_E + ROUND;
-        let n = t - ROUND;
-        let r = xc - n * LN2_HI - n * LN2_LO;
-        let r2 = r * r;
-        let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
-            * r
-            + 1.666_666_5e-1)
-            * r
-            + 5.000_000_1e-1;
-        let er = p * r2 + r + 1.0;
-        // n lies in [-126, 128]; scaling by 2^(n/2) twice keeps both factors normal.
-        let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
-        let n1 = ni >> 1;
-        let n2 = ni - n1;
-        let s1 = f32::from_bits(((n1 + 127) << 23) as u32);
-        let s2 = f32::from_bits(((n2 + 127) << 23) as u32);
-        let y = er * s1 * s2;
-        if x < LO {
-            0.0
-        } else if x > HI {
-            f32::INFINITY
-        } else {
-            y
-        }
+        exp_f32::<false>(self)
     }
+}
+
+/// a·b + c, fused when `FMA`.
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
+/// Cephes' `expf` reduction and polynomial: e^x = 2^n · e^r with n = round(x·log2 e),
+/// |r| ≤ ln2/2, e^r = 1 + r + r²·P(r) with P of degree 5. Branch-free (compares become
+/// selects, rounding is the 1.5·2^23 trick, 2^n is built in the exponent bits) so that a loop
+/// of it vectorises on baseline x86-64. P is evaluated by Estrin's scheme rather than
+/// Horner's: its shorter dependency chain measured faster (8.5 against 9.6 µs for 16 384 f32
+/// with AVX2). Fused or not, the result is within about 1 ulp of e^x.
+#[inline(always)]
+fn exp_f32<const FMA: bool>(x: f32) -> f32 {
+    // ln(f32::MIN_POSITIVE), rounded up, so that 2^n stays a normal number; and an upper
+    // clamp with round(x·log2 e) ≤ 127 by a safe margin (127.5·ln 2 ≈ 88.376).
+    const LO: f32 = -87.336_55;
+    const HI: f32 = 88.3;
+    // Adding then subtracting 1.5·2^23 rounds to the nearest integer, and leaves that
+    // integer in the low mantissa bits of the sum.
+    const ROUND: f32 = 12_582_912.0;
+    // ln 2 split so that n·LN2_HI is exact for the n in range (Cody–Waite).
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Cephes' coefficients (its first, 5.0000001201e-1, is 0.5 in f32).
+    const P: [f32; 6] = [0.5, 1.666_666_5e-1, 4.166_579_6e-2, 8.333_452e-3, 1.398_199_9e-3, 1.987_569_1e-4];
+    // One two-way select per line: a three-way `if / else if` becomes a branch and stops the
+    // loop from vectorising. NaN passes through both.
+    let xc = if x < LO { LO } else { x };
+    let xc = if xc > HI { HI } else { xc };
+    let t = madd::<FMA>(xc, std::f32::consts::LOG2_E, ROUND);
+    let n = t - ROUND;
+    let r = madd::<FMA>(n, -LN2_LO, madd::<FMA>(n, -LN2_HI, xc));
+    let r2 = r * r;
+    let r4 = r2 * r2;
+    let p = madd::<FMA>(
+        r4,
+        madd::<FMA>(P[5], r, P[4]),
+        madd::<FMA>(r2, madd::<FMA>(P[3], r, P[2]), madd::<FMA>(P[1], r, P[0])),
+    );
+    let er = madd::<FMA>(r2, p, 1.0 + r);
+    // 2^n from the low bits of t: (n + 127) << 23. Wrapping ops: no overflow is possible for
+    // clamped inputs, and an overflow check would keep debug builds scalar.
+    let two_n = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
+    let y = er * two_n;
+    if x < LO { 0.0 } else { y }
 }
 
 /// V-trace targets and policy-gradient advantages (Espeholt et al. 2018, "IMPALA", eq. 1 and
@@ -188,43 +218,13 @@ pub fn vtrace<F: AdvFloat>(
     params: &VTraceParams,
     out: &mut VTraceOutput<F>,
 ) -> Result<()> {
-    let (t, b) = (input.t, input.b);
     let n = check_shapes(input, out)?;
     let p = Kernel::new(params)?;
     if n == 0 {
         return Ok(());
     }
     let VTraceOutput { vs, pg_advantages } = out;
-    // The pg buffer holds ρ_s until the backward pass overwrites row s with A_s: a separate,
-    // branch-free pass lets the exponentials vectorise, and needs no scratch memory.
-    for (rho, &lr) in pg_advantages.iter_mut().zip(input.log_rhos) {
-        *rho = lr.fast_exp();
-    }
-    // Backward over time. While row s is computed, row s+1 of `vs` still holds the
-    // accumulator v_{s+1} − V(x_{s+1}); adding V(x_{s+1}) afterwards finalises it. Keeping
-    // the accumulator exact (rather than recomputing it as v − V) avoids a cancellation.
-    let last = (t - 1) * b;
-    p.last_row(
-        &mut vs[last..],
-        &mut pg_advantages[last..],
-        &input.rewards[last..],
-        &input.discounts[last..],
-        &input.values[last..],
-        input.bootstrap_value,
-    );
-    for s in (0..t - 1).rev() {
-        let (i, j, k) = (s * b, (s + 1) * b, (s + 2) * b);
-        p.row(
-            &mut vs[i..k],
-            &mut pg_advantages[i..j],
-            &input.rewards[i..j],
-            &input.discounts[i..j],
-            &input.values[i..k],
-        );
-    }
-    for (v, &value) in vs[..b].iter_mut().zip(&input.values[..b]) {
-        *v = *v + value;
-    }
+    simd_dispatch(input, &p, vs, pg_advantages);
     Ok(())
 }
 
@@ -241,9 +241,8 @@ pub fn vtrace_alloc<F: AdvFloat>(
 /// Checks every length against `t`·`b`; returns `t`·`b`.
 fn check_shapes<F>(input: &VTraceInput<'_, F>, out: &VTraceOutput<F>) -> Result<usize> {
     let (t, b) = (input.t, input.b);
-    let n = t
-        .checked_mul(b)
-        .ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
+    let n =
+        t.checked_mul(b).ok_or_else(|| HerdError::shape(OP, format!("T·B overflows (T = {t}, B = {b})")))?;
     let tb = [
         ("log_rhos", input.log_rhos.len()),
         ("discounts", input.discounts.len()),
@@ -314,40 +313,88 @@ impl<F: AdvFloat> Kernel<F> {
             },
         })
     }
+}
 
-    /// Row T−1: v_T − V(x_T) = 0 and q_T = V(x_T), for both pg conventions.
-    #[inline(always)]
-    fn last_row(&self, acc: &mut [F], pg: &mut [F], r: &[F], g: &[F], v: &[F], boot: &[F]) {
-        let n = acc.len();
-        let (pg, r, g, v, boot) = (&mut pg[..n], &r[..n], &g[..n], &v[..n], &boot[..n]);
-        for j in 0..n {
-            let rho = pg[j];
-            let td = r[j] + g[j] * boot[j] - v[j];
-            acc[j] = min(self.clip_rho, rho) * td;
-            pg[j] = min(self.clip_pg_rho, rho) * td;
-        }
+/// Columns per block of the backward pass: one AVX2 register of f32 (two SSE ones).
+const LANES: usize = 8;
+/// Columns per block where the batch is wide: several independent recurrences in flight hide
+/// the latency of each, and a block reads whole cache lines of every row.
+const WIDE: usize = 16;
+
+/// Runs [`kernel`] compiled for AVX2 and FMA where the CPU has them (Intel since Haswell, AMD
+/// since Excavator), else for the baseline target (SSE2). AVX2 doubles the vector width and
+/// FMA shortens the f32 exponential by a third; FMA is used nowhere else, so the two paths
+/// agree to about an ulp of ρ (and exactly for f64).
+fn simd_dispatch<F: AdvFloat>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: `kernel_avx2_fma` only requires AVX2 and FMA, and the CPU has both
+        // (checked just above).
+        unsafe { kernel_avx2_fma(x, k, vs, pg) };
+        return;
     }
+    kernel::<F, false>(x, k, vs, pg);
+}
 
-    /// Row s < T−1, given rows s and s+1 of `acc` and `v`. On entry `acc` holds
-    /// v_{s+1} − V(x_{s+1}) in its second row, and `pg` holds ρ_s; on exit the first row of
-    /// `acc` holds v_s − V(x_s), the second is finalised to v_{s+1}, and `pg` holds A_s.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn kernel_avx2_fma<F: AdvFloat>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
+    kernel::<F, true>(x, k, vs, pg);
+}
+
+/// The whole computation on shape-checked, non-empty buffers. `FMA`: whether the code is
+/// compiled with fused multiply-adds available (see [`sealed::ExpKernel`]).
+#[inline(always)]
+fn kernel<F: AdvFloat, const FMA: bool>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
+    // The pg buffer holds ρ_s until the backward pass overwrites it with A_s: one separate,
+    // branch-free pass lets the exponentials vectorise, and needs no scratch memory.
+    for (rho, &lr) in pg.iter_mut().zip(x.log_rhos) {
+        *rho = if FMA { lr.exp_fma() } else { lr.fast_exp() };
+    }
+    // Backward over time, one block of columns at a time, so that the running v_{s+1} −
+    // V(x_{s+1}) and V(x_{s+1}) of a block stay in registers for the whole time loop (a
+    // row-at-a-time loop over short rows spends its time on per-row overhead instead).
+    let mut j = 0;
+    while j + WIDE <= x.b {
+        k.block::<WIDE>(x, j, vs, pg);
+        j += WIDE;
+    }
+    while j + LANES <= x.b {
+        k.block::<LANES>(x, j, vs, pg);
+        j += LANES;
+    }
+    for j in j..x.b {
+        k.block::<1>(x, j, vs, pg);
+    }
+}
+
+impl<F: AdvFloat> Kernel<F> {
+    /// Columns `j..j + W`, every time step. On entry `pg` holds ρ; on exit it holds A_s and
+    /// `vs` holds v_s.
     #[inline(always)]
-    fn row(&self, acc: &mut [F], pg: &mut [F], r: &[F], g: &[F], v: &[F]) {
-        let n = pg.len();
-        let (acc, acc_next) = acc.split_at_mut(n);
-        let (v, v_next) = v.split_at(n);
-        // Re-slicing to one length lets LLVM drop every bounds check and vectorise over b.
-        let (acc, acc_next, r, g, v, v_next) =
-            (&mut acc[..n], &mut acc_next[..n], &r[..n], &g[..n], &v[..n], &v_next[..n]);
-        for j in 0..n {
-            let rho = pg[j];
-            let an = acc_next[j];
-            let delta = min(self.clip_rho, rho) * (r[j] + g[j] * v_next[j] - v[j]);
-            let c = self.lambda * min(self.clip_c, rho);
-            acc[j] = delta + g[j] * c * an;
-            let q = v_next[j] + self.pg_mix * an;
-            pg[j] = min(self.clip_pg_rho, rho) * (r[j] + g[j] * q - v[j]);
-            acc_next[j] = v_next[j] + an;
+    fn block<const W: usize>(&self, x: &VTraceInput<'_, F>, j: usize, vs: &mut [F], pg: &mut [F]) {
+        let lanes = |row: &[F], i: usize| -> [F; W] {
+            let row = &row[i..i + W];
+            std::array::from_fn(|l| row[l])
+        };
+        // v_{s+1} − V(x_{s+1}), zero at s + 1 = T, where v_T = V(x_T). Then the general row
+        // below is exact on row T−1 too: q = V(x_T) + mix·0 and δ + γ·c·0 = δ.
+        let mut acc = [F::zero(); W];
+        let mut v_next = lanes(x.bootstrap_value, j);
+        for s in (0..x.t).rev() {
+            let i = s * x.b + j;
+            let (rho, r, g, v) =
+                (lanes(pg, i), lanes(x.rewards, i), lanes(x.discounts, i), lanes(x.values, i));
+            let (vs, pg) = (&mut vs[i..i + W], &mut pg[i..i + W]);
+            for l in 0..W {
+                let delta = min(self.clip_rho, rho[l]) * (r[l] + g[l] * v_next[l] - v[l]);
+                let q = v_next[l] + self.pg_mix * acc[l];
+                pg[l] = min(self.clip_pg_rho, rho[l]) * (r[l] + g[l] * q - v[l]);
+                let c = self.lambda * min(self.clip_c, rho[l]);
+                acc[l] = delta + g[l] * c * acc[l];
+                vs[l] = v[l] + acc[l];
+            }
+            v_next = v;
         }
     }
 }

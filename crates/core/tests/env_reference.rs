@@ -20,6 +20,8 @@
 //! The file ends with the environments' contract: action validation, clipping, seeding and the
 //! no-allocation step path.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -41,134 +43,6 @@ const REWARD_TOL: f64 = 0.0;
 /// How many mismatches are listed in a failure message.
 const MAX_REPORTED: usize = 20;
 
-/// The reference file with every number parsed correctly rounded.
-///
-/// serde_json's default float parser (without its `float_roundtrip` feature, which this
-/// workspace does not enable) is sometimes an ulp off — it reads `0.013925140450899175` as
-/// `0.013925140450899176` — and a bit-exact comparison sees that. So the text is walked once
-/// more and each number literal handed to `str::parse`, which rounds correctly.
-/// `common::load` runs first so that a missing or invalid file fails as in the other tests.
-fn load_exact(file: &str) -> Value {
-    common::load(file);
-    let path = common::reference_dir().join(file);
-    let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("{}: unreadable: {e}", path.display()));
-    let mut parser = ExactJson { text: &text, at: 0 };
-    let value = parser.value();
-    parser.skip_whitespace();
-    assert_eq!(
-        parser.at,
-        text.len(),
-        "{}: trailing characters",
-        path.display()
-    );
-    value
-}
-
-/// A minimal JSON reader for a document that serde_json has already validated.
-struct ExactJson<'a> {
-    text: &'a str,
-    at: usize,
-}
-
-impl ExactJson<'_> {
-    fn peek(&self) -> u8 {
-        *self
-            .text
-            .as_bytes()
-            .get(self.at)
-            .unwrap_or_else(|| panic!("unexpected end of JSON"))
-    }
-
-    fn skip_whitespace(&mut self) {
-        while self.at < self.text.len() && self.peek().is_ascii_whitespace() {
-            self.at += 1;
-        }
-    }
-
-    /// Consumes `c` (after whitespace) if it is next.
-    fn eat(&mut self, c: u8) -> bool {
-        self.skip_whitespace();
-        let found = self.peek() == c;
-        self.at += usize::from(found);
-        found
-    }
-
-    fn value(&mut self) -> Value {
-        self.skip_whitespace();
-        match self.peek() {
-            b'{' => {
-                self.at += 1;
-                let mut map = serde_json::Map::new();
-                if !self.eat(b'}') {
-                    loop {
-                        self.skip_whitespace();
-                        let key = self.string();
-                        assert!(self.eat(b':'), "JSON: expected ':' at byte {}", self.at);
-                        map.insert(key, self.value());
-                        if self.eat(b'}') {
-                            break;
-                        }
-                        assert!(self.eat(b','), "JSON: expected ',' at byte {}", self.at);
-                    }
-                }
-                Value::Object(map)
-            }
-            b'[' => {
-                self.at += 1;
-                let mut items = Vec::new();
-                if !self.eat(b']') {
-                    loop {
-                        items.push(self.value());
-                        if self.eat(b']') {
-                            break;
-                        }
-                        assert!(self.eat(b','), "JSON: expected ',' at byte {}", self.at);
-                    }
-                }
-                Value::Array(items)
-            }
-            b'"' => Value::String(self.string()),
-            _ => self.literal(),
-        }
-    }
-
-    /// A string literal, unescaped by serde_json (strings have no rounding to get wrong).
-    fn string(&mut self) -> String {
-        let start = self.at;
-        self.at += 1;
-        while self.peek() != b'"' {
-            self.at += if self.peek() == b'\\' { 2 } else { 1 };
-        }
-        self.at += 1;
-        serde_json::from_str(&self.text[start..self.at])
-            .unwrap_or_else(|e| panic!("JSON string at byte {start}: {e}"))
-    }
-
-    /// `true`, `false`, `null` or a number.
-    fn literal(&mut self) -> Value {
-        let start = self.at;
-        while self.at < self.text.len()
-            && matches!(self.peek(), b'a'..=b'z' | b'0'..=b'9' | b'-' | b'+' | b'.' | b'E')
-        {
-            self.at += 1;
-        }
-        match &self.text[start..self.at] {
-            "true" => Value::Bool(true),
-            "false" => Value::Bool(false),
-            "null" => Value::Null,
-            number => match number.parse::<i64>() {
-                Ok(int) => Value::from(int),
-                Err(_) => Value::from(
-                    number
-                        .parse::<f64>()
-                        .unwrap_or_else(|e| panic!("JSON number {number:?}: {e}")),
-                ),
-            },
-        }
-    }
-}
-
 /// The largest deviations seen over some steps, and the mismatches beyond tolerance.
 #[derive(Debug, Default)]
 struct Deviations {
@@ -186,39 +60,27 @@ impl Deviations {
 
     fn obs(&mut self, ctx: &str, got: &[f32], want: &[f64]) {
         if got.len() != want.len() {
-            return self.fail(format!(
-                "{ctx}: obs has {} components, expected {}",
-                got.len(),
-                want.len()
-            ));
+            return self.fail(format!("{ctx}: obs has {} components, expected {}", got.len(), want.len()));
         }
         for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
             // The stored float64 is an exact float32 value.
             let d = (f64::from(g) - f64::from(w as f32)).abs();
             self.obs = self.obs.max(d);
             if d > OBS_TOL || g.is_nan() {
-                self.fail(format!(
-                    "{ctx}: obs[{i}] = {g:e}, Gymnasium {w:e} (|Δ| {d:e})"
-                ));
+                self.fail(format!("{ctx}: obs[{i}] = {g:e}, Gymnasium {w:e} (|Δ| {d:e})"));
             }
         }
     }
 
     fn state(&mut self, ctx: &str, got: &[f64], want: &[f64]) {
         if got.len() != want.len() {
-            return self.fail(format!(
-                "{ctx}: state has {} components, expected {}",
-                got.len(),
-                want.len()
-            ));
+            return self.fail(format!("{ctx}: state has {} components, expected {}", got.len(), want.len()));
         }
         for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
             let d = (g - w).abs();
             self.state = self.state.max(d);
             if d > STATE_TOL || g.is_nan() {
-                self.fail(format!(
-                    "{ctx}: state[{i}] = {g:e}, Gymnasium {w:e} (|Δ| {d:e})"
-                ));
+                self.fail(format!("{ctx}: state[{i}] = {g:e}, Gymnasium {w:e} (|Δ| {d:e})"));
             }
         }
     }
@@ -227,9 +89,7 @@ impl Deviations {
         let d = (got - want).abs();
         self.reward = self.reward.max(d);
         if d > REWARD_TOL || got.is_nan() {
-            self.fail(format!(
-                "{ctx}: reward = {got:e}, Gymnasium {want:e} (|Δ| {d:e})"
-            ));
+            self.fail(format!("{ctx}: reward = {got:e}, Gymnasium {want:e} (|Δ| {d:e})"));
         }
     }
 
@@ -249,14 +109,11 @@ impl Deviations {
 }
 
 fn field<'a>(v: &'a Value, key: &str, ctx: &str) -> &'a Value {
-    v.get(key)
-        .unwrap_or_else(|| panic!("{ctx}: the reference case has no `{key}`"))
+    v.get(key).unwrap_or_else(|| panic!("{ctx}: the reference case has no `{key}`"))
 }
 
 fn array<'a>(v: &'a Value, key: &str, ctx: &str) -> &'a Vec<Value> {
-    field(v, key, ctx)
-        .as_array()
-        .unwrap_or_else(|| panic!("{ctx}: `{key}` is not an array"))
+    field(v, key, ctx).as_array().unwrap_or_else(|| panic!("{ctx}: `{key}` is not an array"))
 }
 
 /// A stored action: an int for `Discrete`, `[a]` for a one-component `Box`.
@@ -335,19 +192,12 @@ fn observe<E: Env>(env: &E) -> Vec<f32> {
 
 fn seeded_case(id: &str, case: &Value, ctx: &str) -> Deviations {
     let mut env = make(id, 0).unwrap_or_else(|e| panic!("{ctx}: {e}"));
-    let seed = field(case, "seed", ctx)
-        .as_u64()
-        .unwrap_or_else(|| panic!("{ctx}: bad seed"));
+    let seed = field(case, "seed", ctx).as_u64().unwrap_or_else(|| panic!("{ctx}: bad seed"));
     env.reset(Some(seed));
     let reset_state = common::f64s(field(case, "reset_state", ctx));
-    env.set_state(&reset_state)
-        .unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    env.set_state(&reset_state).unwrap_or_else(|e| panic!("{ctx}: {e}"));
     let mut dev = Deviations::default();
-    dev.obs(
-        &format!("{ctx} reset"),
-        &observe(&env),
-        &common::f64s(field(case, "reset_obs", ctx)),
-    );
+    dev.obs(&format!("{ctx} reset"), &observe(&env), &common::f64s(field(case, "reset_obs", ctx)));
     dev.merge(replay(&mut env, case, ctx));
     dev
 }
@@ -362,14 +212,11 @@ fn from_state_case(id: &str, env_doc: &Value, case: &Value, ctx: &str) -> Deviat
         .and_then(Value::as_str)
         .unwrap_or("float64");
     match dtype {
-        "float64" => env
-            .set_state(&state)
-            .unwrap_or_else(|e| panic!("{ctx}: {e}")),
+        "float64" => env.set_state(&state).unwrap_or_else(|e| panic!("{ctx}: {e}")),
         "float32" => match env.inner_mut() {
             ClassicEnv::MountainCarContinuous(e) => {
                 let state: Vec<f32> = state.iter().map(|&s| s as f32).collect();
-                e.set_state_f32(&state)
-                    .unwrap_or_else(|e| panic!("{ctx}: {e}"));
+                e.set_state_f32(&state).unwrap_or_else(|e| panic!("{ctx}: {e}"));
             }
             other => panic!("{ctx}: no float32 state setter for {}", other.id()),
         },
@@ -383,15 +230,13 @@ fn continue_after_terminated_case(id: &str, case: &Value, ctx: &str) -> Deviatio
     env.reset(Some(0));
     let state = common::f64s(field(case, "state", ctx));
     let inner = env.inner_mut();
-    inner
-        .set_state(&state)
-        .unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    inner.set_state(&state).unwrap_or_else(|e| panic!("{ctx}: {e}"));
     replay(inner, case, ctx)
 }
 
 #[test]
 fn every_reference_trajectory_matches_gymnasium() {
-    let doc = load_exact(REFERENCE_FILE);
+    let doc = common::load(REFERENCE_FILE);
     let envs = doc
         .get("envs")
         .and_then(Value::as_object)
@@ -446,10 +291,7 @@ fn every_reference_trajectory_matches_gymnasium() {
 /// Parses one bound of a Gymnasium `Box` repr: `[ -1. 2.5 inf]` or a scalar `-2.0`.
 fn parse_bound(text: &str, dim: usize) -> Vec<f32> {
     let text = text.trim();
-    let parse = |s: &str| {
-        s.parse::<f32>()
-            .unwrap_or_else(|e| panic!("bound {s:?}: {e}"))
-    };
+    let parse = |s: &str| s.parse::<f32>().unwrap_or_else(|e| panic!("bound {s:?}: {e}"));
     match text.strip_prefix('[').and_then(|t| t.strip_suffix(']')) {
         Some(list) => list.split_whitespace().map(parse).collect(),
         None => vec![parse(text); dim],
@@ -460,34 +302,23 @@ fn parse_bound(text: &str, dim: usize) -> Vec<f32> {
 /// numpy prints float32 bounds with the shortest digits that round-trip, so parsing them as
 /// f32 recovers the exact bounds.
 fn parse_space(repr: &str) -> Space {
-    if let Some(n) = repr
-        .strip_prefix("Discrete(")
-        .and_then(|r| r.strip_suffix(')'))
-    {
-        return Space::Discrete {
-            n: n.parse().unwrap_or_else(|e| panic!("{repr}: {e}")),
-        };
+    if let Some(n) = repr.strip_prefix("Discrete(").and_then(|r| r.strip_suffix(')')) {
+        return Space::Discrete { n: n.parse().unwrap_or_else(|e| panic!("{repr}: {e}")) };
     }
     let inner = repr
         .strip_prefix("Box(")
         .and_then(|r| r.strip_suffix(", float32)"))
         .unwrap_or_else(|| panic!("unexpected space {repr}"));
-    let (bounds, shape) = inner
-        .rsplit_once(", (")
-        .unwrap_or_else(|| panic!("no shape in {repr}"));
+    let (bounds, shape) = inner.rsplit_once(", (").unwrap_or_else(|| panic!("no shape in {repr}"));
     let dim: usize = shape
         .trim_end_matches(')')
         .trim_end_matches(',')
         .parse()
         .unwrap_or_else(|e| panic!("{repr}: shape: {e}"));
     let (low, high) = if bounds.starts_with('[') {
-        bounds
-            .split_once("], ")
-            .map(|(l, h)| (format!("{l}]"), h.to_string()))
+        bounds.split_once("], ").map(|(l, h)| (format!("{l}]"), h.to_string()))
     } else {
-        bounds
-            .split_once(", ")
-            .map(|(l, h)| (l.to_string(), h.to_string()))
+        bounds.split_once(", ").map(|(l, h)| (l.to_string(), h.to_string()))
     }
     .unwrap_or_else(|| panic!("no bounds in {repr}"));
     Space::boxed(parse_bound(&low, dim), parse_bound(&high, dim))
@@ -495,58 +326,28 @@ fn parse_space(repr: &str) -> Space {
 
 #[test]
 fn spaces_and_time_limits_match_gymnasium() {
-    let doc = load_exact(REFERENCE_FILE);
-    let envs = doc
-        .get("envs")
-        .and_then(Value::as_object)
-        .expect("an `envs` object");
+    let doc = common::load(REFERENCE_FILE);
+    let envs = doc.get("envs").and_then(Value::as_object).expect("an `envs` object");
     assert!(!envs.is_empty());
     for (id, env_doc) in envs {
         let env = make(id, 0).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(env.id(), id);
-        let steps = field(env_doc, "max_episode_steps", id)
-            .as_u64()
-            .map(|s| s as u32);
+        let steps = field(env_doc, "max_episode_steps", id).as_u64().map(|s| s as u32);
         assert_eq!(env.max_episode_steps(), steps, "{id}: time limit");
-        let obs = field(env_doc, "observation_space", id)
-            .as_str()
-            .expect("a space repr");
-        assert_eq!(
-            env.observation_space(),
-            parse_space(obs),
-            "{id}: observation space {obs}"
-        );
-        assert_eq!(
-            env.observation_space().flat_dim(),
-            env.obs_dim(),
-            "{id}: obs_dim"
-        );
-        let act = field(env_doc, "action_space", id)
-            .as_str()
-            .expect("a space repr");
-        assert_eq!(
-            env.action_space(),
-            parse_space(act),
-            "{id}: action space {act}"
-        );
+        let obs = field(env_doc, "observation_space", id).as_str().expect("a space repr");
+        assert_eq!(env.observation_space(), parse_space(obs), "{id}: observation space {obs}");
+        assert_eq!(env.observation_space().flat_dim(), env.obs_dim(), "{id}: obs_dim");
+        let act = field(env_doc, "action_space", id).as_str().expect("a space repr");
+        assert_eq!(env.action_space(), parse_space(act), "{id}: action space {act}");
         let layout = array(env_doc, "state_layout", id);
-        assert_eq!(
-            env.state().len(),
-            layout.len(),
-            "{id}: state layout {layout:?}"
-        );
+        assert_eq!(env.state().len(), layout.len(), "{id}: state layout {layout:?}");
     }
 }
 
 // ---- The environments' contract ----------------------------------------------------------
 
-const ALL_IDS: [&str; 5] = [
-    "CartPole-v1",
-    "Acrobot-v1",
-    "MountainCar-v0",
-    "MountainCarContinuous-v0",
-    "Pendulum-v1",
-];
+const ALL_IDS: [&str; 5] =
+    ["CartPole-v1", "Acrobot-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1"];
 
 #[test]
 fn unknown_env_id_is_an_error_naming_it() {
@@ -554,10 +355,7 @@ fn unknown_env_id_is_an_error_naming_it() {
         Err(e @ HerdError::UnknownEnv { .. }) => {
             let msg = e.to_string();
             assert!(msg.contains("CartPole-v7"), "{msg}");
-            assert!(
-                msg.contains("CartPole-v1"),
-                "the message should list the known ids: {msg}"
-            );
+            assert!(msg.contains("CartPole-v1"), "the message should list the known ids: {msg}");
         }
         Err(e) => panic!("wrong error {e}"),
         Ok(_) => panic!("an unknown id was accepted"),
@@ -573,9 +371,7 @@ fn discrete_action_out_of_range_is_an_error_and_changes_nothing() {
         let mut obs = vec![0.0; env.obs_dim()];
         for bad in [-1, n, i64::MAX] {
             match env.step_into(Action::Discrete(bad), &mut obs) {
-                Err(HerdError::ActionOutOfRange {
-                    action, n: got_n, ..
-                }) => {
+                Err(HerdError::ActionOutOfRange { action, n: got_n, .. }) => {
                     assert_eq!((action, got_n), (bad, n as usize), "{id}");
                 }
                 other => panic!("{id}: action {bad} gave {other:?}"),
@@ -585,16 +381,8 @@ fn discrete_action_out_of_range_is_an_error_and_changes_nothing() {
             env.step_into(Action::Continuous(&[0.0]), &mut obs),
             Err(HerdError::ActionKind { .. })
         ));
-        assert_eq!(
-            env.state(),
-            before,
-            "{id}: a rejected action moved the state"
-        );
-        assert_eq!(
-            env.elapsed_steps(),
-            0,
-            "{id}: a rejected action counted as a step"
-        );
+        assert_eq!(env.state(), before, "{id}: a rejected action moved the state");
+        assert_eq!(env.elapsed_steps(), 0, "{id}: a rejected action counted as a step");
     }
 }
 
@@ -606,16 +394,11 @@ fn continuous_action_of_wrong_length_is_an_error() {
         let mut obs = vec![0.0; env.obs_dim()];
         for bad in [&[][..], &[0.5, 0.5][..]] {
             match env.step_into(Action::Continuous(bad), &mut obs) {
-                Err(HerdError::ActionLength {
-                    expected: 1, got, ..
-                }) => assert_eq!(got, bad.len()),
+                Err(HerdError::ActionLength { expected: 1, got, .. }) => assert_eq!(got, bad.len()),
                 other => panic!("{id}: action {bad:?} gave {other:?}"),
             }
         }
-        assert!(matches!(
-            env.step_into(Action::Discrete(0), &mut obs),
-            Err(HerdError::ActionKind { .. })
-        ));
+        assert!(matches!(env.step_into(Action::Discrete(0), &mut obs), Err(HerdError::ActionKind { .. })));
     }
 }
 
@@ -635,11 +418,7 @@ fn non_finite_action_is_an_error() {
                 "{id}: action {bad} was accepted"
             );
         }
-        assert_eq!(
-            env.state(),
-            before,
-            "{id}: a rejected action moved the state"
-        );
+        assert_eq!(env.state(), before, "{id}: a rejected action moved the state");
     }
 }
 
@@ -651,12 +430,8 @@ fn pendulum_clips_the_torque_for_dynamics_and_cost() {
         let mut b = a.clone();
         let (mut oa, mut ob) = ([0.0; 3], [0.0; 3]);
         for _ in 0..20 {
-            let ra = a
-                .step_into(Action::Continuous(&[outside]), &mut oa)
-                .expect("finite");
-            let rb = b
-                .step_into(Action::Continuous(&[edge]), &mut ob)
-                .expect("finite");
+            let ra = a.step_into(Action::Continuous(&[outside]), &mut oa).expect("finite");
+            let rb = b.step_into(Action::Continuous(&[edge]), &mut ob).expect("finite");
             assert_eq!(ra, rb);
             assert_eq!(oa, ob);
             assert_eq!(a.state(), b.state());
@@ -675,24 +450,15 @@ fn mountain_car_continuous_clips_the_force_but_not_the_reward() {
     let mut exact_one = a.clone();
     let (mut oa, mut ob, mut o1) = ([0.0; 2], [0.0; 2], [0.0; 2]);
     for _ in 0..20 {
-        let ra = a
-            .step_into(Action::Continuous(&[1.5]), &mut oa)
-            .expect("finite");
-        let rb = b
-            .step_into(Action::Continuous(&[7.0]), &mut ob)
-            .expect("finite");
-        exact_one
-            .step_into(Action::Continuous(&[1.0]), &mut o1)
-            .expect("finite");
+        let ra = a.step_into(Action::Continuous(&[1.5]), &mut oa).expect("finite");
+        let rb = b.step_into(Action::Continuous(&[7.0]), &mut ob).expect("finite");
+        exact_one.step_into(Action::Continuous(&[1.0]), &mut o1).expect("finite");
         assert_eq!(oa, ob);
         assert_eq!(a.state(), b.state());
         assert_eq!(ra.reward, -(1.5f64 * 1.5) * 0.1);
         assert_eq!(rb.reward, -(7.0f64 * 7.0) * 0.1);
         for (clipped, one) in oa.iter().zip(&o1) {
-            assert!(
-                (clipped - one).abs() < 1e-6,
-                "clipping to 1 moved the car elsewhere"
-            );
+            assert!((clipped - one).abs() < 1e-6, "clipping to 1 moved the car elsewhere");
         }
     }
 }
@@ -705,18 +471,10 @@ fn reset_is_reproducible_and_draws_gymnasiums_initial_distribution() {
         let first_state = env.state();
         let next = env.reset(None);
         assert_ne!(first, next, "{id}: reset(None) repeated the episode");
-        assert_eq!(
-            env.reset(Some(42)),
-            first,
-            "{id}: reset(Some(42)) is not reproducible"
-        );
+        assert_eq!(env.reset(Some(42)), first, "{id}: reset(Some(42)) is not reproducible");
         assert_eq!(env.state(), first_state);
         let mut fresh = make(id, 42).expect("registered");
-        assert_eq!(
-            fresh.state(),
-            first_state,
-            "{id}: new(seed) should start as reset(Some(seed))"
-        );
+        assert_eq!(fresh.state(), first_state, "{id}: new(seed) should start as reset(Some(seed))");
         assert_eq!(fresh.reset(Some(42)), first);
 
         for seed in 0..200 {
@@ -726,16 +484,28 @@ fn reset_is_reproducible_and_draws_gymnasiums_initial_distribution() {
             let ok = match id {
                 "CartPole-v1" => s.iter().all(|&x| within(x, 0.05)),
                 // Gymnasium rounds Acrobot's reset state to float32.
-                "Acrobot-v1" => s
-                    .iter()
-                    .all(|&x| within(x, 0.1) && f64::from(x as f32) == x),
-                "MountainCar-v0" | "MountainCarContinuous-v0" => {
-                    (-0.6..-0.4).contains(&s[0]) && s[1] == 0.0
-                }
+                "Acrobot-v1" => s.iter().all(|&x| within(x, 0.1) && f64::from(x as f32) == x),
+                "MountainCar-v0" | "MountainCarContinuous-v0" => (-0.6..-0.4).contains(&s[0]) && s[1] == 0.0,
                 "Pendulum-v1" => within(s[0], std::f64::consts::PI) && within(s[1], 1.0),
                 _ => unreachable!(),
             };
             assert!(ok, "{id}: seed {seed} drew {s:?}");
+        }
+    }
+}
+
+#[test]
+fn acrobot_steps_end_from_extreme_hand_set_angles() {
+    // Gymnasium's while-loop wrap would spin for ages on these (forever on infinity).
+    let mut env = make("Acrobot-v1", 0).expect("registered");
+    let mut obs = [0.0; 6];
+    let turn = -std::f64::consts::PI..=std::f64::consts::PI;
+    for theta in [1e300, -1e12, f64::INFINITY] {
+        env.set_state(&[theta, 0.5, 0.0, 0.0]).expect("four components");
+        env.step_into(Action::Discrete(1), &mut obs).expect("a valid action");
+        let s = env.state();
+        if theta.is_finite() {
+            assert!(turn.contains(&s[0]) && turn.contains(&s[1]), "{s:?} was not wrapped");
         }
     }
 }
@@ -785,9 +555,6 @@ fn stepping_and_observing_never_allocate() {
             }
         }
         let allocations = ALLOCATIONS.with(Cell::get) - before;
-        assert_eq!(
-            allocations, 0,
-            "{id}: the step path allocated {allocations} times"
-        );
+        assert_eq!(allocations, 0, "{id}: the step path allocated {allocations} times");
     }
 }

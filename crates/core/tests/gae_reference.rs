@@ -10,6 +10,8 @@
 //! `truncated` flags and the terminal values and does that bootstrap itself, so the test maps
 //! `terminated = dones ∧ ¬truncated`. Every case and element, within abs 1e-9 + rel 1e-9.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use herd_core::gae::{GaeInput, GaeOutput, GaeParams, gae, gae_alloc};
@@ -157,7 +159,8 @@ fn f32_matches_the_float64_reference_loosely() {
     let close = |g: f64, w: f64| (g - w).abs() <= F32_ABS_TOL + F32_REL_TOL * w.abs();
     let mut failures = Vec::new();
     for c in &cases {
-        let (r, v, tv, lv) = (f32s(&c.rewards), f32s(&c.values), f32s(&c.terminal_values), f32s(&c.last_value));
+        let (r, v, tv, lv) =
+            (f32s(&c.rewards), f32s(&c.values), f32s(&c.terminal_values), f32s(&c.last_value));
         let input = GaeInput {
             rewards: &r,
             values: &v,

@@ -1,6 +1,8 @@
 //! The optimiser against hand-computed Adam/AdamW/RMSProp steps, exact save/restore,
 //! gradient clipping and schedules.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use candle_core::{DType, Device, Tensor, Var};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::ParamStore;
@@ -31,7 +33,8 @@ fn adam_matches_hand_computed_steps() {
     let (b1, b2, eps, lr) = (0.9f64, 0.999f64, 1e-8f64, 0.01f64);
     let c = [1.0f32, 3.0, -0.5];
     let s = store(&[0.5, -1.0, 2.0]);
-    let mut opt = Optimizer::new(OptimizerKind::Adam { beta1: b1, beta2: b2, eps, weight_decay: 0.0 }, &s).unwrap();
+    let mut opt =
+        Optimizer::new(OptimizerKind::Adam { beta1: b1, beta2: b2, eps, weight_decay: 0.0 }, &s).unwrap();
     let mut w: Vec<f64> = vec![0.5, -1.0, 2.0];
     let (mut m, mut v) = (vec![0.0f64; 3], vec![0.0f64; 3]);
     for t in 1..=20 {
@@ -54,7 +57,9 @@ fn adam_matches_hand_computed_steps() {
 #[test]
 fn adamw_decays_decoupled_and_rmsprop_matches() {
     let s = store(&[1.0]);
-    let mut opt = Optimizer::new(OptimizerKind::AdamW { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1 }, &s).unwrap();
+    let mut opt =
+        Optimizer::new(OptimizerKind::AdamW { beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1 }, &s)
+            .unwrap();
     opt.step(&s, &grads(&s, &[0.0]), 0.1, None).unwrap();
     // Zero gradient: only the decay acts, w ← w(1 − lr·wd).
     assert!((values(&s)[0] - 0.99).abs() < 1e-7);
@@ -84,7 +89,9 @@ fn clipping_scales_the_global_norm() {
     // Adam's first step is lr·sign(g) whatever the scale, so use the moments: after one clipped
     // step m = (1 − β₁)·g·(max/|g|).
     let s = store(&[3.0, 4.0]);
-    let mut opt = Optimizer::new(OptimizerKind::Adam { beta1: 0.5, beta2: 0.5, eps: 1e-8, weight_decay: 0.0 }, &s).unwrap();
+    let mut opt =
+        Optimizer::new(OptimizerKind::Adam { beta1: 0.5, beta2: 0.5, eps: 1e-8, weight_decay: 0.0 }, &s)
+            .unwrap();
     opt.step(&s, &grads(&s, &[1.0, 1.0]), 0.0, Some(1.0)).unwrap();
     let bytes = opt.to_bytes().unwrap();
     let (_, t) = safetensors_tensors(&bytes);
@@ -97,7 +104,9 @@ fn safetensors_tensors(bytes: &[u8]) -> ((), Vec<(String, Vec<f32>)>) {
     let mut out: Vec<(String, Vec<f32>)> = st
         .tensors()
         .into_iter()
-        .map(|(k, v)| (k, v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()))
+        .map(|(k, v)| {
+            (k, v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        })
         .collect();
     out.sort_by(|a, b| a.0.cmp(&b.0));
     ((), out)
@@ -136,7 +145,10 @@ fn mismatched_state_and_bad_inputs_are_errors() {
     let b = store(&[1.0, 2.0, 3.0]);
     let err = Optimizer::from_bytes(&bytes, &b, "opt.safetensors").unwrap_err().to_string();
     assert!(err.contains("opt.safetensors"), "{err}");
-    assert!(Optimizer::new(OptimizerKind::Adam { beta1: 1.0, beta2: 0.9, eps: 1e-8, weight_decay: 0.0 }, &a).is_err());
+    assert!(
+        Optimizer::new(OptimizerKind::Adam { beta1: 1.0, beta2: 0.9, eps: 1e-8, weight_decay: 0.0 }, &a)
+            .is_err()
+    );
     let mut opt = Optimizer::new(OptimizerKind::adam(), &a).unwrap();
     assert!(opt.step(&a, &grads(&a, &[1.0, 1.0]), f64::NAN, None).is_err());
     // NaN gradients are refused and leave the parameters alone.

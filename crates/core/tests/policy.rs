@@ -1,9 +1,11 @@
 //! Candle policies: distributions against closed forms, file round trips and mismatch errors.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use candle_core::{DType, Device, Tensor};
 use herd_core::Space;
 use herd_core::normalizer::RunningMeanStd;
-use herd_core::policy::{ActBatch, ActorCritic, PolicySpec, QNetSpec, QNetwork, Activation};
+use herd_core::policy::{ActBatch, Activation, ActorCritic, PolicySpec, QNetSpec, QNetwork};
 use rand::SeedableRng;
 
 const TOL: f64 = 1e-5;
@@ -22,16 +24,19 @@ fn obs_batch(b: usize, d: usize) -> Vec<f32> {
 
 #[test]
 fn categorical_log_probs_sum_to_one_and_entropy_matches() {
-    let p = ActorCritic::new(PolicySpec { hidden: vec![16], ..PolicySpec::new(4, Space::Discrete { n: 3 }) }, 1).unwrap();
+    let p =
+        ActorCritic::new(PolicySpec { hidden: vec![16], ..PolicySpec::new(4, Space::Discrete { n: 3 }) }, 1)
+            .unwrap();
     let obs = Tensor::from_vec(obs_batch(5, 4), (5, 4), &Device::Cpu).unwrap();
     let out = p.forward(&obs).unwrap();
     assert_eq!(out.head.dims(), &[5, 3]);
     assert_eq!(out.value.dims(), &[5]);
-    let mut probs = vec![0.0f64; 5];
-    let mut ent = vec![0.0f64; 5];
+    let mut probs = [0.0f64; 5];
+    let mut ent = [0.0f64; 5];
     for a in 0..3u32 {
         let acts = Tensor::from_vec(vec![a; 5], 5, &Device::Cpu).unwrap();
-        let lp = p.log_prob(&out.head, &acts).unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
+        let lp =
+            p.log_prob(&out.head, &acts).unwrap().to_dtype(DType::F64).unwrap().to_vec1::<f64>().unwrap();
         for i in 0..5 {
             probs[i] += lp[i].exp();
             ent[i] -= lp[i].exp() * lp[i];
@@ -82,7 +87,8 @@ fn act_records_log_probs_that_the_tensor_path_agrees_with() {
         p.act(&obs, &mut rng, false, &mut out).unwrap();
         assert_eq!(out.log_probs.len(), b);
         assert_eq!(out.values.len(), b);
-        let head = p.forward(&Tensor::from_vec(obs.clone(), (b, spec.obs_dim), &Device::Cpu).unwrap()).unwrap().head;
+        let head =
+            p.forward(&Tensor::from_vec(obs.clone(), (b, spec.obs_dim), &Device::Cpu).unwrap()).unwrap().head;
         let actions = if spec.action_space.is_continuous() {
             Tensor::from_vec(out.continuous.clone(), (b, 1), &Device::Cpu).unwrap()
         } else {
@@ -100,7 +106,7 @@ fn act_records_log_probs_that_the_tensor_path_agrees_with() {
 fn sampling_frequencies_follow_the_policy() {
     // A Discrete(2) policy at init is near uniform: frequencies of action 1 near its probability.
     let p = ActorCritic::new(discrete_spec(), 4).unwrap();
-    let obs = vec![0.1f32, -0.2, 0.05, 0.3].repeat(4000);
+    let obs = [0.1f32, -0.2, 0.05, 0.3].repeat(4000);
     let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
     let mut out = ActBatch::default();
     p.act(&obs, &mut rng, false, &mut out).unwrap();
@@ -117,7 +123,11 @@ fn sampling_frequencies_follow_the_policy() {
 fn save_and_load_round_trip_with_normalisers() {
     let dir = std::env::temp_dir().join(format!("herd-policy-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    for (i, spec) in [discrete_spec(), continuous_spec(), PolicySpec { shared_torso: true, ..discrete_spec() }].into_iter().enumerate() {
+    for (i, spec) in
+        [discrete_spec(), continuous_spec(), PolicySpec { shared_torso: true, ..discrete_spec() }]
+            .into_iter()
+            .enumerate()
+    {
         let mut p = ActorCritic::new(spec.clone(), 10 + i as u64).unwrap();
         let mut norm = RunningMeanStd::new(spec.obs_dim, 10.0);
         norm.update(&obs_batch(8, spec.obs_dim)).unwrap();
@@ -129,7 +139,10 @@ fn save_and_load_round_trip_with_normalisers() {
         assert_eq!(q.obs_norm, p.obs_norm);
         for ((n1, v1), (n2, v2)) in p.params().iter().zip(q.params().iter()) {
             assert_eq!(n1, n2);
-            assert_eq!(v1.flatten_all().unwrap().to_vec1::<f32>().unwrap(), v2.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            assert_eq!(
+                v1.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                v2.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            );
         }
         // Saving again gives the same bytes.
         assert_eq!(p.to_bytes().unwrap(), q.to_bytes().unwrap());
@@ -146,7 +159,11 @@ fn loading_a_mismatched_file_is_a_clear_error() {
     let err = other.load_weights(&bytes, "weights.safetensors").unwrap_err().to_string();
     assert!(err.contains("weights.safetensors") && err.contains("does not match"), "{err}");
     // A Q-network file is not a policy.
-    let q = QNetwork::new(QNetSpec { obs_dim: 4, n_actions: 2, hidden: vec![8], activation: Activation::Relu, dueling: true }, 0).unwrap();
+    let q = QNetwork::new(
+        QNetSpec { obs_dim: 4, n_actions: 2, hidden: vec![8], activation: Activation::Relu, dueling: true },
+        0,
+    )
+    .unwrap();
     let err = ActorCritic::from_bytes(&q.to_bytes().unwrap(), "q.safetensors").unwrap_err().to_string();
     assert!(err.contains("herd-qnet") && err.contains("herd-policy"), "{err}");
     // Garbage.
@@ -164,7 +181,13 @@ fn loading_a_mismatched_file_is_a_clear_error() {
 
 #[test]
 fn dueling_q_values_decompose_and_round_trip() {
-    let spec = QNetSpec { obs_dim: 4, n_actions: 3, hidden: vec![16, 16], activation: Activation::Relu, dueling: true };
+    let spec = QNetSpec {
+        obs_dim: 4,
+        n_actions: 3,
+        hidden: vec![16, 16],
+        activation: Activation::Relu,
+        dueling: true,
+    };
     let q = QNetwork::new(spec, 5).unwrap();
     let obs = Tensor::from_vec(obs_batch(6, 4), (6, 4), &Device::Cpu).unwrap();
     let qv = q.forward(&obs).unwrap();

@@ -6,6 +6,8 @@
 //! normalised with torch's unbiased std; `clipfrac` uses a strict `>` on the raw ratio. Every
 //! case, every field, within abs 1e-9 + rel 1e-9 in F64.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
@@ -39,8 +41,9 @@ impl Case {
             clip_vloss: flag("clip_vloss"),
             normalize_advantages: flag("normalize_advantages"),
         };
-        let inputs = ["new_logprob", "old_logprob", "advantages", "returns", "values", "old_values", "entropy"]
-            .map(|k| common::f64s(&c[k]));
+        let inputs =
+            ["new_logprob", "old_logprob", "advantages", "returns", "values", "old_values", "entropy"]
+                .map(|k| common::f64s(&c[k]));
         Case { name, params, inputs, doc: c.clone() }
     }
 
@@ -102,7 +105,12 @@ fn check_case(c: &Case, dtype: DType, close: impl Fn(f64, f64) -> bool, failures
     for (field, got) in [("ratio", vec1(&out.ratio)), ("advantages_used", vec1(&out.advantages_used))] {
         let want = common::f64s(&c.doc[field]);
         if got.len() != want.len() {
-            failures.push(format!("{} ({dtype:?}): {field} has {} elements, want {}", c.name, got.len(), want.len()));
+            failures.push(format!(
+                "{} ({dtype:?}): {field} has {} elements, want {}",
+                c.name,
+                got.len(),
+                want.len()
+            ));
             continue;
         }
         for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
@@ -173,7 +181,8 @@ fn gradients_match_finite_differences() {
         let out = ppo_loss(&input, &c.params).unwrap_or_else(|e| panic!("{}: {e}", c.name));
         let grads = out.loss.backward().expect("backward");
         for (var, (which, field)) in vars.iter().zip([(0, "new_logprob"), (4, "values"), (6, "entropy")]) {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{}: no gradient for {field}", c.name));
+            let g =
+                grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{}: no gradient for {field}", c.name));
             let g = vec1(g);
             for (i, &gi) in g.iter().enumerate() {
                 let f0 = loss_at(c, which, i, 0.0);
@@ -186,12 +195,16 @@ fn gradients_match_finite_differences() {
                 let fd = (fp - fm) / (2.0 * FD_STEP);
                 checked += 1;
                 if (gi - fd).abs() > FD_TOL * (1.0 + fd.abs()) {
-                    failures.push(format!("{}: d loss / d {field}[{i}] = {gi:e}, finite difference {fd:e}", c.name));
+                    failures.push(format!(
+                        "{}: d loss / d {field}[{i}] = {gi:e}, finite difference {fd:e}",
+                        c.name
+                    ));
                 }
             }
         }
     }
     report(&failures, cases.len());
+    assert!(checked > 0, "no gradient element was checked");
     assert!(skipped * 100 <= checked, "{skipped} elements on kinks out of {checked}: the check is too weak");
 }
 

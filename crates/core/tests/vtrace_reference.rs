@@ -7,6 +7,8 @@
 //! (λ also mixes the pg bootstrap) and `pg_advantages_paper` the paper's (λ only in c_s). Every
 //! case is checked, every element, within abs 1e-9 + rel 1e-9.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use herd_core::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace, vtrace_alloc};
@@ -140,7 +142,14 @@ fn vs_and_paper_pg_advantages_match_the_paper_convention() {
         let out = vtrace_alloc(&c.input(), &c.params(PgAdvantage::Paper))
             .unwrap_or_else(|e| panic!("{}: {e}", c.name));
         compare(&mut failures, &c.name, "vs", &out.vs, &c.vs, common::close);
-        compare(&mut failures, &c.name, "pg_advantages_paper", &out.pg_advantages, &c.pg_paper, common::close);
+        compare(
+            &mut failures,
+            &c.name,
+            "pg_advantages_paper",
+            &out.pg_advantages,
+            &c.pg_paper,
+            common::close,
+        );
     }
     report(&failures, cases.len());
 }
@@ -151,8 +160,10 @@ fn reused_buffers_give_the_same_results() {
     let cases = cases();
     let mut failures = Vec::new();
     for c in &cases {
-        let mut out = VTraceOutput { vs: vec![f64::NAN; c.t * c.b], pg_advantages: vec![f64::NAN; c.t * c.b] };
-        vtrace(&c.input(), &c.params(PgAdvantage::Rlax), &mut out).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+        let mut out =
+            VTraceOutput { vs: vec![f64::NAN; c.t * c.b], pg_advantages: vec![f64::NAN; c.t * c.b] };
+        vtrace(&c.input(), &c.params(PgAdvantage::Rlax), &mut out)
+            .unwrap_or_else(|e| panic!("{}: {e}", c.name));
         compare(&mut failures, &c.name, "vs", &out.vs, &c.vs, common::close);
         compare(&mut failures, &c.name, "pg_advantages", &out.pg_advantages, &c.pg_rlax, common::close);
     }
@@ -166,9 +177,24 @@ fn f32_matches_the_float64_reference_loosely() {
     let close = |g: f64, w: f64| (g - w).abs() <= F32_ABS_TOL + F32_REL_TOL * w.abs();
     let mut failures = Vec::new();
     for c in &cases {
-        let (lr, d, r, v, bv) = (f32s(&c.log_rhos), f32s(&c.discounts), f32s(&c.rewards), f32s(&c.values), f32s(&c.bootstrap_value));
-        let input = VTraceInput { log_rhos: &lr, discounts: &d, rewards: &r, values: &v, bootstrap_value: &bv, t: c.t, b: c.b };
-        let out = vtrace_alloc(&input, &c.params(PgAdvantage::Rlax)).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+        let (lr, d, r, v, bv) = (
+            f32s(&c.log_rhos),
+            f32s(&c.discounts),
+            f32s(&c.rewards),
+            f32s(&c.values),
+            f32s(&c.bootstrap_value),
+        );
+        let input = VTraceInput {
+            log_rhos: &lr,
+            discounts: &d,
+            rewards: &r,
+            values: &v,
+            bootstrap_value: &bv,
+            t: c.t,
+            b: c.b,
+        };
+        let out =
+            vtrace_alloc(&input, &c.params(PgAdvantage::Rlax)).unwrap_or_else(|e| panic!("{}: {e}", c.name));
         let widen = |x: &[f32]| x.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
         compare(&mut failures, &c.name, "vs (f32)", &widen(&out.vs), &c.vs, close);
         compare(&mut failures, &c.name, "pg_advantages (f32)", &widen(&out.pg_advantages), &c.pg_rlax, close);

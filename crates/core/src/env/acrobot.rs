@@ -24,9 +24,11 @@
 //! so [`Acrobot`] rounds it the same way; a step computes in float64 from then on (`np.append`
 //! of a python float promotes the state to float64). The reset observation is computed in
 //! float64 and rounded, where Gymnasium applies numpy's float32 `cos`/`sin` to the float32
-//! state; the two agree on every stored reset (both are accurate to well under a float32 ulp
-//! there). Powers `x**2` of numpy float64 scalars go through libm's `pow`, which is not always
-//! the correctly rounded `x*x`, so [`npy_square`] calls `pow` too.
+//! state: the two agree on every stored reset, but a reset observation could in principle
+//! differ by one float32 ulp (the state and every later step are unaffected). Powers `x**2` of
+//! numpy float64 scalars go through libm's `pow`, which is not always the correctly rounded
+//! `x*x`, so [`npy_square`] calls `pow` too (the Acrobot vectors match either way; Pendulum's
+//! tell the two apart and confirm `pow`).
 
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
@@ -79,10 +81,7 @@ impl Acrobot {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self {
-            state: [0.0; 4],
-            rng: SmallRng::seed_from_u64(seed),
-        };
+        let mut env = Self { state: [0.0; 4], rng: SmallRng::seed_from_u64(seed) };
         env.draw_initial_state();
         env
     }
@@ -103,19 +102,12 @@ impl Acrobot {
 /// Gymnasium's `_dsdt` ("book" dynamics): the time derivative of the augmented state
 /// `[θ1, θ2, θ̇1, θ̇2, a]`. Written term by term in Gymnasium's order so that it rounds the same.
 fn dsdt(y: &[f64; 5]) -> [f64; 5] {
-    let (m1, m2, l1, lc1, lc2) = (
-        LINK_MASS_1,
-        LINK_MASS_2,
-        LINK_LENGTH_1,
-        LINK_COM_POS_1,
-        LINK_COM_POS_2,
-    );
+    let (m1, m2, l1, lc1, lc2) = (LINK_MASS_1, LINK_MASS_2, LINK_LENGTH_1, LINK_COM_POS_1, LINK_COM_POS_2);
     let (i1, i2, g) = (LINK_MOI, LINK_MOI, GRAVITY);
     let [theta1, theta2, dtheta1, dtheta2, a] = *y;
 
     // The squares of constants are exact, so plain products equal Python's `**` there.
-    let d1 =
-        m1 * (lc1 * lc1) + m2 * (l1 * l1 + lc2 * lc2 + 2.0 * l1 * lc2 * theta2.cos()) + i1 + i2;
+    let d1 = m1 * (lc1 * lc1) + m2 * (l1 * l1 + lc2 * lc2 + 2.0 * l1 * lc2 * theta2.cos()) + i1 + i2;
     let d2 = m2 * (lc2 * lc2 + l1 * lc2 * theta2.cos()) + i2;
     let phi2 = m2 * lc2 * g * (theta1 + theta2 - PI / 2.0).cos();
     let phi1 = -m2 * l1 * lc2 * npy_square(dtheta2) * theta2.sin()
@@ -145,10 +137,18 @@ fn rk4(y0: &[f64; 5]) -> [f64; 5] {
     std::array::from_fn(|i| y0[i] + h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]))
 }
 
+/// Beyond this many turns out of range, [`wrap`]'s loops would spin for seconds (forever for an
+/// infinite angle, where Gymnasium hangs). Only a hand-set state gets there.
+const MAX_WRAP_TURNS: f64 = 1e6;
+
 /// Gymnasium's `wrap(x, −π, π)`: shifts by whole turns with while-loops (not a modulo), which
-/// rounds differently from `rem_euclid` for angles more than a turn out.
+/// rounds differently from `rem_euclid` for angles more than a turn out. Angles beyond
+/// [`MAX_WRAP_TURNS`] are wrapped with `rem_euclid` instead, so that a step always ends.
 fn wrap(mut x: f64, m: f64, big_m: f64) -> f64 {
     let diff = big_m - m;
+    if x.abs() > MAX_WRAP_TURNS * diff {
+        return (x - m).rem_euclid(diff) + m;
+    }
     while x > big_m {
         x -= diff;
     }
@@ -203,11 +203,7 @@ impl Env for Acrobot {
         let terminated = self.terminal();
         let reward = if terminated { 0.0 } else { -1.0 };
         self.observe_into(obs);
-        Ok(StepOutcome {
-            reward,
-            terminated,
-            truncated: false,
-        })
+        Ok(StepOutcome { reward, terminated, truncated: false })
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -59,11 +59,8 @@ impl CartPole {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self {
-            state: [0.0; 4],
-            steps_beyond_terminated: None,
-            rng: SmallRng::seed_from_u64(seed),
-        };
+        let mut env =
+            Self { state: [0.0; 4], steps_beyond_terminated: None, rng: SmallRng::seed_from_u64(seed) };
         env.draw_initial_state();
         env
     }
@@ -121,14 +118,13 @@ impl Env for CartPole {
         let xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS;
 
         // Explicit Euler: positions advance with the velocities of the previous state.
-        self.state = [
-            x + TAU * x_dot,
-            x_dot + TAU * xacc,
-            theta + TAU * theta_dot,
-            theta_dot + TAU * thetaacc,
-        ];
+        self.state =
+            [x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc];
         let [x, _, theta, _] = self.state;
 
+        // Gymnasium's four comparisons, kept as they are: a NaN state does not terminate,
+        // where `!(-b..=b).contains(&x)` would say it does.
+        #[allow(clippy::manual_range_contains)]
         let terminated = x < -X_THRESHOLD
             || x > X_THRESHOLD
             || theta < -THETA_THRESHOLD_RADIANS
@@ -147,11 +143,7 @@ impl Env for CartPole {
         };
 
         self.observe_into(obs);
-        Ok(StepOutcome {
-            reward,
-            terminated,
-            truncated: false,
-        })
+        Ok(StepOutcome { reward, terminated, truncated: false })
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -96,11 +96,9 @@ pub(crate) fn discrete_action(env: &'static str, action: Action<'_>, n: usize) -
     match action {
         Action::Discrete(a) if (0..n as i64).contains(&a) => Ok(a as usize),
         Action::Discrete(a) => Err(crate::HerdError::ActionOutOfRange { env, action: a, n }),
-        Action::Continuous(_) => Err(crate::HerdError::ActionKind {
-            env,
-            expected: "discrete",
-            got: "continuous",
-        }),
+        Action::Continuous(_) => {
+            Err(crate::HerdError::ActionKind { env, expected: "discrete", got: "continuous" })
+        }
     }
 }
 
@@ -110,11 +108,9 @@ pub(crate) fn scalar_continuous_action(env: &'static str, action: Action<'_>) ->
         Action::Continuous([a]) if a.is_finite() => Ok(*a),
         Action::Continuous([a]) => Err(crate::HerdError::NonFiniteAction { env, index: 0, value: *a }),
         Action::Continuous(a) => Err(crate::HerdError::ActionLength { env, expected: 1, got: a.len() }),
-        Action::Discrete(_) => Err(crate::HerdError::ActionKind {
-            env,
-            expected: "continuous",
-            got: "discrete",
-        }),
+        Action::Discrete(_) => {
+            Err(crate::HerdError::ActionKind { env, expected: "continuous", got: "discrete" })
+        }
     }
 }
 

@@ -48,10 +48,7 @@ impl MountainCar {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self {
-            state: [0.0; 2],
-            rng: SmallRng::seed_from_u64(seed),
-        };
+        let mut env = Self { state: [0.0; 2], rng: SmallRng::seed_from_u64(seed) };
         env.draw_initial_state();
         env
     }
@@ -61,9 +58,15 @@ impl MountainCar {
     }
 }
 
-/// `np.clip(x, lo, hi)` for a float64 scalar that is not NaN.
+/// `np.clip(x, lo, hi)` on a float64 scalar (a NaN stays NaN, as in numpy).
 fn clip(x: f64, lo: f64, hi: f64) -> f64 {
-    x.max(lo).min(hi)
+    if x < lo {
+        lo
+    } else if x > hi {
+        hi
+    } else {
+        x
+    }
 }
 
 impl Env for MountainCar {
@@ -109,11 +112,7 @@ impl Env for MountainCar {
         let terminated = position >= GOAL_POSITION && velocity >= GOAL_VELOCITY;
         self.state = [position, velocity];
         self.observe_into(obs);
-        Ok(StepOutcome {
-            reward: -1.0,
-            terminated,
-            truncated: false,
-        })
+        Ok(StepOutcome { reward: -1.0, terminated, truncated: false })
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

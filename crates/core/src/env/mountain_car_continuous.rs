@@ -45,6 +45,8 @@ const RESET_LOW: f64 = -0.6;
 const RESET_HIGH: f64 = -0.4;
 /// The reward for reaching the flag.
 const GOAL_REWARD: f64 = 100.0;
+/// Weight of the squared (unclipped) action in the cost.
+const ACTION_COST: f64 = 0.1;
 
 /// A number as Python/numpy 2 types it during Gymnasium's step.
 #[derive(Debug, Clone, Copy)]
@@ -151,11 +153,7 @@ impl MountainCarContinuous {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self {
-            state: [0.0; 2],
-            state_is_f32: false,
-            rng: SmallRng::seed_from_u64(seed),
-        };
+        let mut env = Self { state: [0.0; 2], state_is_f32: false, rng: SmallRng::seed_from_u64(seed) };
         env.draw_initial_state();
         env
     }
@@ -184,11 +182,7 @@ impl MountainCarContinuous {
     /// The state components as the numpy scalars that `self.state[i]` yields.
     fn scalars(&self) -> (Num, Num) {
         let [p, v] = self.state;
-        if self.state_is_f32 {
-            (Num::F32(p as f32), Num::F32(v as f32))
-        } else {
-            (Num::F64(p), Num::F64(v))
-        }
+        if self.state_is_f32 { (Num::F32(p as f32), Num::F32(v as f32)) } else { (Num::F64(p), Num::F64(v)) }
     }
 }
 
@@ -226,16 +220,8 @@ impl Env for MountainCarContinuous {
 
         // Python's max(x, y) returns y only if y > x, and min(x, y) returns y only if y < x.
         let action = Num::F32(a);
-        let force = if Num::Py(MIN_ACTION).gt(action) {
-            Num::Py(MIN_ACTION)
-        } else {
-            action
-        };
-        let force = if Num::Py(MAX_ACTION).lt(force) {
-            Num::Py(MAX_ACTION)
-        } else {
-            force
-        };
+        let force = if Num::Py(MIN_ACTION).gt(action) { Num::Py(MIN_ACTION) } else { action };
+        let force = if Num::Py(MAX_ACTION).lt(force) { Num::Py(MAX_ACTION) } else { force };
 
         // `math.cos` returns a Python float whatever the type of `3 * position`.
         let cos = Num::Py(Num::Py(3.0).mul(position).value().cos());
@@ -261,17 +247,13 @@ impl Env for MountainCarContinuous {
         let terminated = position.ge(Num::Py(GOAL_POSITION)) && velocity.ge(Num::Py(GOAL_VELOCITY));
         let a = f64::from(a);
         let goal = if terminated { GOAL_REWARD } else { 0.0 };
-        let reward = goal - a * a * 0.1;
+        let reward = goal - a * a * ACTION_COST;
 
         // `np.array([position, velocity], dtype=np.float32)`.
         self.state = [position, velocity].map(|x| f64::from(x.value() as f32));
         self.state_is_f32 = true;
         self.observe_into(obs);
-        Ok(StepOutcome {
-            reward,
-            terminated,
-            truncated: false,
-        })
+        Ok(StepOutcome { reward, terminated, truncated: false })
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -84,19 +84,14 @@ impl Pendulum {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self {
-            state: [0.0; 2],
-            rng: SmallRng::seed_from_u64(seed),
-        };
+        let mut env = Self { state: [0.0; 2], rng: SmallRng::seed_from_u64(seed) };
         env.draw_initial_state();
         env
     }
 
     fn draw_initial_state(&mut self) {
-        self.state = [
-            self.rng.random_range(-DEFAULT_X..DEFAULT_X),
-            self.rng.random_range(-DEFAULT_Y..DEFAULT_Y),
-        ];
+        self.state =
+            [self.rng.random_range(-DEFAULT_X..DEFAULT_X), self.rng.random_range(-DEFAULT_Y..DEFAULT_Y)];
     }
 }
 
@@ -144,11 +139,7 @@ impl Env for Pendulum {
         self.state = [newth, newthdot];
 
         self.observe_into(obs);
-        Ok(StepOutcome {
-            reward: -costs,
-            terminated: false,
-            truncated: false,
-        })
+        Ok(StepOutcome { reward: -costs, terminated: false, truncated: false })
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -2,8 +2,7 @@
 //! [`make`], herd's `gym.make`.
 
 use super::{
-    Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome,
-    TimeLimit,
+    Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome, TimeLimit,
 };
 use crate::{HerdError, Result, Space};
 
@@ -58,9 +57,7 @@ pub fn make(id: &str, seed: u64) -> Result<GymEnv> {
         "CartPole-v1" => ClassicEnv::CartPole(CartPole::new(seed)),
         "Acrobot-v1" => ClassicEnv::Acrobot(Acrobot::new(seed)),
         "MountainCar-v0" => ClassicEnv::MountainCar(MountainCar::new(seed)),
-        "MountainCarContinuous-v0" => {
-            ClassicEnv::MountainCarContinuous(MountainCarContinuous::new(seed))
-        }
+        "MountainCarContinuous-v0" => ClassicEnv::MountainCarContinuous(MountainCarContinuous::new(seed)),
         "Pendulum-v1" => ClassicEnv::Pendulum(Pendulum::new(seed)),
         other => unreachable!("registry entry {other} has no constructor"),
     };

@@ -149,17 +149,38 @@ impl ActorCritic {
             let h = *sizes.last().unwrap_or(&spec.obs_dim);
             let torso = Mlp::new(
                 &mut params,
-                MlpInit { prefix: "torso", sizes: &sizes, activation: act, hidden_gain: root2, out_gain: root2, activate_last: true },
+                MlpInit {
+                    prefix: "torso",
+                    sizes: &sizes,
+                    activation: act,
+                    hidden_gain: root2,
+                    out_gain: root2,
+                    activate_last: true,
+                },
                 &mut rng,
             )?;
             let pi = Mlp::new(
                 &mut params,
-                MlpInit { prefix: "pi", sizes: &[h, k], activation: act, hidden_gain: root2, out_gain: 0.01, activate_last: false },
+                MlpInit {
+                    prefix: "pi",
+                    sizes: &[h, k],
+                    activation: act,
+                    hidden_gain: root2,
+                    out_gain: 0.01,
+                    activate_last: false,
+                },
                 &mut rng,
             )?;
             let v = Mlp::new(
                 &mut params,
-                MlpInit { prefix: "v", sizes: &[h, 1], activation: act, hidden_gain: root2, out_gain: 1.0, activate_last: false },
+                MlpInit {
+                    prefix: "v",
+                    sizes: &[h, 1],
+                    activation: act,
+                    hidden_gain: root2,
+                    out_gain: 1.0,
+                    activate_last: false,
+                },
                 &mut rng,
             )?;
             Body::Shared { torso, pi, v }
@@ -173,12 +194,26 @@ impl ActorCritic {
             let (a_sizes, c_sizes) = (sizes(k), sizes(1));
             let actor = Mlp::new(
                 &mut params,
-                MlpInit { prefix: "actor", sizes: &a_sizes, activation: act, hidden_gain: root2, out_gain: 0.01, activate_last: false },
+                MlpInit {
+                    prefix: "actor",
+                    sizes: &a_sizes,
+                    activation: act,
+                    hidden_gain: root2,
+                    out_gain: 0.01,
+                    activate_last: false,
+                },
                 &mut rng,
             )?;
             let critic = Mlp::new(
                 &mut params,
-                MlpInit { prefix: "critic", sizes: &c_sizes, activation: act, hidden_gain: root2, out_gain: 1.0, activate_last: false },
+                MlpInit {
+                    prefix: "critic",
+                    sizes: &c_sizes,
+                    activation: act,
+                    hidden_gain: root2,
+                    out_gain: 1.0,
+                    activate_last: false,
+                },
                 &mut rng,
             )?;
             Body::Separate { actor, critic }
@@ -245,9 +280,15 @@ impl ActorCritic {
     /// Chooses actions for a row-major `[B × obs_dim]` batch of raw observations with one
     /// batched forward pass: samples (or takes the mode, with `deterministic`) and records
     /// log-probabilities, values and head outputs in `out`.
-    pub fn act<R: Rng + ?Sized>(&self, obs: &[f32], rng: &mut R, deterministic: bool, out: &mut ActBatch) -> Result<()> {
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        obs: &[f32],
+        rng: &mut R,
+        deterministic: bool,
+        out: &mut ActBatch,
+    ) -> Result<()> {
         let d = self.spec.obs_dim;
-        if obs.is_empty() || obs.len() % d != 0 {
+        if obs.is_empty() || !obs.len().is_multiple_of(d) {
             return Err(HerdError::shape(
                 "ActorCritic::act",
                 format!("{} observation values are not whole rows of obs_dim {d}", obs.len()),

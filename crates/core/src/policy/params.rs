@@ -165,10 +165,7 @@ pub fn decode(bytes: &[u8], source: &str) -> Result<(FileHeader, HashMap<String,
 /// Checks that a header is of the expected format and a known version.
 pub fn expect_format(header: &FileHeader, format: &str, version: u32, source: &str) -> Result<()> {
     if header.format != format {
-        return Err(HerdError::format(
-            source,
-            format!("holds a {:?}, expected a {format:?}", header.format),
-        ));
+        return Err(HerdError::format(source, format!("holds a {:?}, expected a {format:?}", header.format)));
     }
     if header.format_version != version {
         return Err(HerdError::format(

@@ -50,7 +50,11 @@ pub struct QNetwork {
 impl QNetwork {
     /// A freshly initialised network (orthogonal, gain √2 hidden and 1 at the outputs).
     pub fn new(spec: QNetSpec, seed: u64) -> Result<Self> {
-        if spec.obs_dim == 0 || spec.n_actions == 0 || spec.hidden.contains(&0) || (spec.dueling && spec.hidden.is_empty()) {
+        if spec.obs_dim == 0
+            || spec.n_actions == 0
+            || spec.hidden.contains(&0)
+            || (spec.dueling && spec.hidden.is_empty())
+        {
             return Err(HerdError::InvalidParameter {
                 op: "QNetSpec",
                 name: "spec",
@@ -77,13 +81,24 @@ impl QNetwork {
             QBody::Dueling {
                 torso: Mlp::new(&mut params, init("torso", &sizes, true, g), &mut rng)?,
                 value: Mlp::new(&mut params, init("value", &[h, 1], false, 1.0), &mut rng)?,
-                advantage: Mlp::new(&mut params, init("advantage", &[h, spec.n_actions], false, 1.0), &mut rng)?,
+                advantage: Mlp::new(
+                    &mut params,
+                    init("advantage", &[h, spec.n_actions], false, 1.0),
+                    &mut rng,
+                )?,
             }
         } else {
             sizes.push(spec.n_actions);
             QBody::Plain(Mlp::new(
                 &mut params,
-                MlpInit { prefix: "q", sizes: &sizes, activation: act, hidden_gain: g, out_gain: 1.0, activate_last: false },
+                MlpInit {
+                    prefix: "q",
+                    sizes: &sizes,
+                    activation: act,
+                    hidden_gain: g,
+                    out_gain: 1.0,
+                    activate_last: false,
+                },
                 &mut rng,
             )?)
         };
@@ -115,10 +130,19 @@ impl QNetwork {
     }
 
     /// ε-greedy actions for a row-major `[B × obs_dim]` batch, written into `out` (`[B]`).
-    pub fn act<R: Rng + ?Sized>(&self, obs: &[f32], epsilon: f64, rng: &mut R, out: &mut Vec<i64>) -> Result<()> {
+    pub fn act<R: Rng + ?Sized>(
+        &self,
+        obs: &[f32],
+        epsilon: f64,
+        rng: &mut R,
+        out: &mut Vec<i64>,
+    ) -> Result<()> {
         let d = self.spec.obs_dim;
-        if obs.is_empty() || obs.len() % d != 0 {
-            return Err(HerdError::shape("QNetwork::act", format!("{} values are not whole rows of {d}", obs.len())));
+        if obs.is_empty() || !obs.len().is_multiple_of(d) {
+            return Err(HerdError::shape(
+                "QNetwork::act",
+                format!("{} values are not whole rows of {d}", obs.len()),
+            ));
         }
         let b = obs.len() / d;
         let q = self.forward(&Tensor::from_slice(obs, (b, d), &Device::Cpu)?)?;

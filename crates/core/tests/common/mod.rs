@@ -5,6 +5,7 @@
 //! `$HERD_REFERENCE_DIR` when set, else `../shared/reference` relative to the repository root.
 //! A missing file is a test failure, never a skip: the tests must not pass vacuously.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 #![allow(dead_code)]
 
 use std::path::PathBuf;

@@ -1,0 +1,201 @@
+//! A tiny fork-join pool for [`crate::VecEnv`]: persistent workers that wait for the next step
+//! by spinning briefly and then parking.
+//!
+//! A vectorised step of 1024 CartPoles takes ~35 µs on one core, so the fork and the join must
+//! cost well under a microsecond to be worth splitting. rayon's pool parks idle workers at
+//! once and a cross-pool `install` wakes them through a condition variable, which costs more
+//! than the work itself here. These workers spin for up to [`SPIN`] after each job (the next
+//! step usually arrives within that), then park; nothing is allocated per job.
+
+use std::cell::UnsafeCell;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering::*};
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+/// How long an idle worker spins before it parks.
+const SPIN: Duration = Duration::from_micros(50);
+
+/// A job: called once with each part index `0..parts`.
+type Job<'a> = dyn Fn(usize) + Sync + 'a;
+
+struct Shared {
+    /// Bumped by [`ForkJoin::run`] to hand out a new job.
+    epoch: AtomicU64,
+    /// Workers that have not yet finished the current job.
+    remaining: AtomicUsize,
+    /// Set when a worker's part panicked.
+    panicked: AtomicBool,
+    stop: AtomicBool,
+    /// Per worker: it is parked (or about to), so `run` must unpark it.
+    parked: Vec<AtomicBool>,
+    /// The current job; valid from the epoch bump until `remaining` reaches 0.
+    job: UnsafeCell<*const Job<'static>>,
+}
+
+// SAFETY: `job` is written only by `run` while no worker reads it (before the epoch bump,
+// after `remaining` reached 0) and read by workers only in between; the atomics order both.
+unsafe impl Sync for Shared {}
+unsafe impl Send for Shared {}
+
+/// `workers` background threads plus the calling thread.
+pub(crate) struct ForkJoin {
+    shared: Arc<Shared>,
+    handles: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for ForkJoin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ForkJoin({} workers)", self.handles.len())
+    }
+}
+
+impl ForkJoin {
+    /// Starts `workers` threads named `{name}-{i}`.
+    pub(crate) fn new(workers: usize, name: &str) -> std::io::Result<Self> {
+        let noop: &'static Job<'static> = &|_| {};
+        let shared = Arc::new(Shared {
+            epoch: AtomicU64::new(0),
+            remaining: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+            parked: (0..workers).map(|_| AtomicBool::new(false)).collect(),
+            job: UnsafeCell::new(noop as *const Job<'static>),
+        });
+        let handles = (0..workers)
+            .map(|w| {
+                let shared = Arc::clone(&shared);
+                thread::Builder::new().name(format!("{name}-{w}")).spawn(move || worker(&shared, w))
+            })
+            .collect::<std::io::Result<_>>()?;
+        Ok(Self { shared, handles })
+    }
+
+    /// Number of parts a job is split into: the workers plus the caller.
+    pub(crate) fn parts(&self) -> usize {
+        self.handles.len() + 1
+    }
+
+    /// Runs `job(0)` on the calling thread and `job(1..parts)` on the workers, and returns
+    /// when all have finished. A panic in any part is re-raised here.
+    pub(crate) fn run(&self, job: &Job<'_>) {
+        let s = &*self.shared;
+        // SAFETY: no worker reads `job` now (the previous run waited for all of them), and the
+        // pointer is used only until `remaining` is back to 0, before `job` goes out of scope.
+        let job: &'static Job<'static> =
+            unsafe { std::mem::transmute::<&Job<'_>, &'static Job<'static>>(job) };
+        unsafe { *s.job.get() = job as *const Job<'static> };
+        s.remaining.store(self.handles.len(), Relaxed);
+        s.epoch.fetch_add(1, SeqCst);
+        for (flag, h) in s.parked.iter().zip(&self.handles) {
+            if flag.load(SeqCst) {
+                h.thread().unpark();
+            }
+        }
+        let mine = catch_unwind(AssertUnwindSafe(|| job(0)));
+        let mut spins = 0u32;
+        while s.remaining.load(Acquire) != 0 {
+            spins += 1;
+            if spins < 1 << 16 {
+                std::hint::spin_loop();
+            } else {
+                thread::yield_now();
+            }
+        }
+        if let Err(p) = mine {
+            std::panic::resume_unwind(p);
+        }
+        if s.panicked.swap(false, AcqRel) {
+            panic!("a VecEnv worker thread panicked while stepping its environments");
+        }
+    }
+}
+
+fn worker(s: &Shared, w: usize) {
+    let mut seen = 0u64;
+    loop {
+        let mut idle_since: Option<Instant> = None;
+        let mut spins = 0u32;
+        loop {
+            if s.stop.load(Acquire) {
+                return;
+            }
+            let e = s.epoch.load(Acquire);
+            if e != seen {
+                seen = e;
+                break;
+            }
+            spins = spins.wrapping_add(1);
+            if !spins.is_multiple_of(64) {
+                std::hint::spin_loop();
+                continue;
+            }
+            let since = *idle_since.get_or_insert_with(Instant::now);
+            if since.elapsed() < SPIN {
+                std::hint::spin_loop();
+                continue;
+            }
+            // Announce the park, then re-check: `run` bumps the epoch before reading the flag
+            // (both SeqCst), so either it sees the flag and unparks us, or we see the epoch.
+            s.parked[w].store(true, SeqCst);
+            if s.epoch.load(SeqCst) == seen && !s.stop.load(SeqCst) {
+                thread::park_timeout(Duration::from_millis(100));
+            }
+            s.parked[w].store(false, SeqCst);
+        }
+        // SAFETY: the epoch bump (Acquire above) happened after `run` stored a job that stays
+        // alive until we decrement `remaining`.
+        let job = unsafe { &**s.job.get() };
+        if catch_unwind(AssertUnwindSafe(|| job(w + 1))).is_err() {
+            s.panicked.store(true, Release);
+        }
+        s.remaining.fetch_sub(1, Release);
+    }
+}
+
+impl Drop for ForkJoin {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, SeqCst);
+        for h in &self.handles {
+            h.thread().unpark();
+        }
+        for h in self.handles.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicUsize;
+
+    #[test]
+    fn every_part_runs_once_per_job() {
+        let pool = ForkJoin::new(3, "test").unwrap();
+        let counts: Vec<AtomicUsize> = (0..4).map(|_| AtomicUsize::new(0)).collect();
+        for round in 0..2000 {
+            if round % 500 == 0 {
+                // Let the workers park, to exercise the unpark path.
+                thread::sleep(Duration::from_millis(2));
+            }
+            pool.run(&|i| {
+                counts[i].fetch_add(1, Relaxed);
+            });
+        }
+        assert!(counts.iter().all(|c| c.load(Relaxed) == 2000));
+    }
+
+    #[test]
+    fn a_panicking_part_is_reported_and_the_pool_survives() {
+        let pool = ForkJoin::new(1, "test").unwrap();
+        let r = catch_unwind(AssertUnwindSafe(|| pool.run(&|i| assert!(i != 1, "boom"))));
+        assert!(r.is_err());
+        let hits = AtomicUsize::new(0);
+        pool.run(&|_| {
+            hits.fetch_add(1, Relaxed);
+        });
+        assert_eq!(hits.load(Relaxed), 2);
+    }
+}

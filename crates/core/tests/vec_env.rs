@@ -1,0 +1,118 @@
+//! VecEnv: auto-reset bookkeeping, seeding independent of the thread count, validation.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use herd_core::env::{Action, Env, make};
+use herd_core::vec_env::{Actions, VecEnv};
+use rand::{Rng, SeedableRng};
+
+fn random_actions(rng: &mut impl Rng, n: usize, k: i64) -> Vec<i64> {
+    (0..n).map(|_| rng.random_range(0..k)).collect()
+}
+
+/// Everything a run exposes: observations, rewards and (env, return, length) of each episode.
+type Trace = (Vec<f32>, Vec<f32>, Vec<(usize, f64, u32)>);
+
+/// Runs `steps` random steps and returns every buffer the VecEnv exposes, concatenated.
+fn trace(id: &str, n: usize, threads: usize, steps: usize) -> Trace {
+    let mut v = VecEnv::make(id, n, 42, threads).unwrap();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
+    let (mut obs, mut rew, mut eps) = (Vec::new(), Vec::new(), Vec::new());
+    let cont = v.action_space().is_continuous();
+    for _ in 0..steps {
+        if cont {
+            let a: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
+            v.step(Actions::Continuous(&a)).unwrap();
+        } else {
+            let k = v.action_space().discrete_n().unwrap() as i64;
+            v.step(Actions::Discrete(&random_actions(&mut rng, n, k))).unwrap();
+        }
+        obs.extend_from_slice(v.obs());
+        rew.extend_from_slice(v.rewards());
+        eps.extend(v.completed_episodes().iter().map(|e| (e.env, e.episode_return, e.length)));
+    }
+    (obs, rew, eps)
+}
+
+#[test]
+fn same_seed_same_trajectories_whatever_the_thread_count() {
+    for id in ["CartPole-v1", "Pendulum-v1", "Acrobot-v1"] {
+        let one = trace(id, 300, 1, 250);
+        let two = trace(id, 300, 2, 250);
+        assert_eq!(one, two, "{id}: 1 vs 2 threads");
+        assert!(!one.2.is_empty() || id != "CartPole-v1");
+    }
+}
+
+#[test]
+fn each_env_matches_a_single_env_with_its_seed() {
+    // Environment i of a VecEnv seeded s is the env seeded s + i, auto-reset on episode end.
+    let n = 4;
+    let mut v = VecEnv::make("CartPole-v1", n, 7, 1).unwrap();
+    let mut singles: Vec<_> = (0..n).map(|_| make("CartPole-v1", 0).unwrap()).collect();
+    let mut obs: Vec<Vec<f32>> =
+        singles.iter_mut().enumerate().map(|(i, e)| e.reset(Some(7 + i as u64))).collect();
+    assert_eq!(v.obs(), obs.concat().as_slice());
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
+    let mut returns = vec![0.0f64; n];
+    let mut lengths = vec![0u32; n];
+    let mut episodes = 0;
+    for _ in 0..600 {
+        let a = random_actions(&mut rng, n, 2);
+        v.step(Actions::Discrete(&a)).unwrap();
+        for i in 0..n {
+            let (o, out) = singles[i].step(Action::Discrete(a[i])).unwrap();
+            returns[i] += out.reward;
+            lengths[i] += 1;
+            assert_eq!(v.terminated()[i], out.terminated);
+            assert_eq!(v.truncated()[i], out.truncated);
+            if out.terminated || out.truncated {
+                assert_eq!(v.final_obs(i).unwrap(), o.as_slice(), "final observation kept");
+                let rec = v.completed_episodes().iter().find(|e| e.env == i).unwrap();
+                assert_eq!((rec.episode_return, rec.length), (returns[i], lengths[i]));
+                obs[i] = singles[i].reset(None);
+                returns[i] = 0.0;
+                lengths[i] = 0;
+                episodes += 1;
+            } else {
+                assert!(v.final_obs(i).is_none());
+                obs[i] = o;
+            }
+        }
+        assert_eq!(v.obs(), obs.concat().as_slice());
+    }
+    assert!(episodes > 10, "random CartPole episodes end within 600 steps");
+}
+
+#[test]
+fn truncation_is_recorded_and_bootstrappable() {
+    // Pendulum never terminates: every env truncates at step 200 and the final obs is kept.
+    let mut v = VecEnv::make("Pendulum-v1", 3, 0, 1).unwrap();
+    let a = vec![0.0f32; 3];
+    for t in 1..=200 {
+        v.step(Actions::Continuous(&a)).unwrap();
+        assert_eq!(v.truncated().iter().all(|&x| x), t == 200);
+    }
+    assert_eq!(v.completed_episodes().len(), 3);
+    assert!(v.completed_episodes().iter().all(|e| e.truncated && e.length == 200));
+    assert!(v.final_obs(0).is_some());
+}
+
+#[test]
+fn bad_actions_are_errors_and_leave_the_batch_untouched() {
+    let mut v = VecEnv::make("CartPole-v1", 3, 0, 1).unwrap();
+    let before = v.obs().to_vec();
+    let e = v.step(Actions::Discrete(&[0, 2, 1])).unwrap_err().to_string();
+    assert!(e.contains("action 2") && e.contains("Discrete(2)"), "{e}");
+    let e = v.step(Actions::Discrete(&[0, 1])).unwrap_err().to_string();
+    assert!(e.contains("expected an action of length 3, got 2"), "{e}");
+    assert!(v.step(Actions::Continuous(&[0.0; 3])).is_err());
+    assert_eq!(v.obs(), before.as_slice());
+    let mut p = VecEnv::make("Pendulum-v1", 2, 0, 1).unwrap();
+    let e = p.step(Actions::Continuous(&[0.0, f32::NAN])).unwrap_err().to_string();
+    assert!(e.contains("not finite"), "{e}");
+    assert!(VecEnv::make("CartPole-v1", 0, 0, 1).is_err());
+    assert!(VecEnv::make("CartPole-v1", 2, 0, 0).is_err());
+    let e = VecEnv::make("CartPole-v0", 2, 0, 1).unwrap_err().to_string();
+    assert!(e.contains("CartPole-v0") && e.contains("CartPole-v1"), "{e}");
+}
