@@ -201,7 +201,8 @@ fn bench_envs(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
 
 /// V-trace and GAE on f32 time-major batches with the peers' input distributions.
 fn bench_advantage(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
-    for (t, b) in [(2048usize, 8usize), (128, 256)] {
+    // 2048×8 and 128×256 are the shapes; 2048×64 is the peers' second shape.
+    for (t, b) in [(2048usize, 8usize), (128, 256), (2048, 64)] {
         let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
         let len = t * b;
         let normal = |rng: &mut rand::rngs::SmallRng| rng.sample::<f32, _>(rand_distr::StandardNormal);

@@ -23,7 +23,7 @@ pub enum Activation {
 impl Activation {
     fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
-            Activation::Tanh => x.tanh()?,
+            Activation::Tanh => super::fast_tanh::tanh(x)?,
             Activation::Relu => x.relu()?,
         })
     }

@@ -3,6 +3,7 @@
 
 pub mod actor_critic;
 pub mod distributions;
+pub mod fast_tanh;
 pub mod init;
 pub mod mlp;
 pub mod params;

@@ -4,6 +4,13 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 use herd_learner::bench::{BenchOptions, run_suite};
 
+/// mimalloc instead of glibc's malloc: Candle allocates a fresh buffer for every tensor op,
+/// and glibc returns freed top-of-heap memory to the OS and faults it back in on the next op
+/// (measured here: a batch-256 actor-critic forward took 3.4× longer inside `herd` than in a
+/// fresh process, 58% of the tanh kernel's time on first-touch stores).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// herd: a distributed reinforcement-learning system (IMPALA-style actors and learner).
 #[derive(Debug, Parser)]
 #[command(name = "herd", version, about)]

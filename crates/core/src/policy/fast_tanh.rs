@@ -1,0 +1,151 @@
+//! tanh as one vectorised Candle op.
+//!
+//! Candle's `Tensor::tanh` calls libm's scalar `tanhf` per element (~14 ns each here), which
+//! dominated the forward pass of a 64-64 tanh MLP: at batch 256, 900 µs of the separate
+//! actor-critic's 915 µs. This op evaluates Eigen's rational approximation (the one
+//! TensorFlow's CPU kernels use: a degree 13/6 odd/even polynomial ratio on inputs clamped to
+//! ±7.9053, absolute error below 5e-7 over the whole line) in a loop LLVM vectorises, and its
+//! backward pass `∂tanh(x) = 1 − tanh(x)²` in one fused loop too.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+
+use crate::Result;
+
+/// `tanh(x)` elementwise, with a gradient.
+pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1(FastTanh)?)
+}
+
+/// Eigen's `ptanh_float` (Eigen/src/Core/arch/Default/GenericPacketMathFunctions.h).
+#[inline(always)]
+fn tanh_f32(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    const A1: f32 = 4.893_524_6e-3;
+    const A3: f32 = 6.372_619_3e-4;
+    const A5: f32 = 1.485_722_4e-5;
+    const A7: f32 = 5.122_297e-8;
+    const A9: f32 = -8.604_672e-11;
+    const A11: f32 = 2.000_188e-13;
+    const A13: f32 = -2.760_768_5e-16;
+    const B0: f32 = 4.893_525e-3;
+    const B2: f32 = 2.268_434_6e-3;
+    const B4: f32 = 1.185_347_1e-4;
+    const B6: f32 = 1.198_258_4e-6;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = x2 * A13 + A11;
+    p = p * x2 + A9;
+    p = p * x2 + A7;
+    p = p * x2 + A5;
+    p = p * x2 + A3;
+    p = p * x2 + A1;
+    p *= x;
+    let mut q = x2 * B6 + B4;
+    q = q * x2 + B2;
+    q = q * x2 + B0;
+    p / q
+}
+
+/// The elements of a contiguous storage (inputs are made contiguous before the op runs).
+fn contiguous<'a, T>(s: &'a [T], layout: &Layout) -> candle_core::Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&s[a..b]),
+        None => candle_core::bail!("herd-fast-tanh: non-contiguous input {layout:?}"),
+    }
+}
+
+struct FastTanh;
+
+impl CustomOp1 for FastTanh {
+    fn name(&self) -> &'static str {
+        "herd-fast-tanh"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let shape = layout.shape().clone();
+        match storage {
+            CpuStorage::F32(s) => {
+                let x = contiguous(s, layout)?;
+                Ok((CpuStorage::F32(x.iter().map(|&v| tanh_f32(v)).collect()), shape))
+            }
+            CpuStorage::F64(s) => {
+                let x = contiguous(s, layout)?;
+                Ok((CpuStorage::F64(x.iter().map(|v| v.tanh()).collect()), shape))
+            }
+            _ => candle_core::bail!("herd-fast-tanh: only f32 and f64 are supported"),
+        }
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(res.contiguous()?.apply_op2_no_bwd(&grad_res.contiguous()?, &TanhGrad)?))
+    }
+}
+
+/// `grad · (1 − y²)` for `y = tanh(x)`.
+struct TanhGrad;
+
+impl CustomOp2 for TanhGrad {
+    fn name(&self) -> &'static str {
+        "herd-fast-tanh-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        y: &CpuStorage,
+        ly: &Layout,
+        g: &CpuStorage,
+        lg: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let shape = ly.shape().clone();
+        match (y, g) {
+            (CpuStorage::F32(y), CpuStorage::F32(g)) => {
+                let (y, g) = (contiguous(y, ly)?, contiguous(g, lg)?);
+                Ok((CpuStorage::F32(y.iter().zip(g).map(|(&y, &g)| g * (1.0 - y * y)).collect()), shape))
+            }
+            (CpuStorage::F64(y), CpuStorage::F64(g)) => {
+                let (y, g) = (contiguous(y, ly)?, contiguous(g, lg)?);
+                Ok((CpuStorage::F64(y.iter().zip(g).map(|(&y, &g)| g * (1.0 - y * y)).collect()), shape))
+            }
+            _ => candle_core::bail!("herd-fast-tanh-grad: mismatched or unsupported dtypes"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Measured worst case 4.1e-7, just past the clamp at 7.905 where tanh is 1 − 3.7e-7.
+    const TANH_ABS_TOL: f64 = 5e-7;
+
+    #[test]
+    fn matches_std_tanh_everywhere() {
+        let mut worst = 0.0f64;
+        for i in -2_000_000..=2_000_000 {
+            let x = i as f32 * 1e-5; // [-20, 20]
+            worst = worst.max((tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+        }
+        for x in [f32::MAX, f32::MIN, 1e-30, -1e-30, 0.0] {
+            worst = worst.max((tanh_f32(x) as f64 - (x as f64).tanh()).abs());
+        }
+        assert!(worst < TANH_ABS_TOL, "worst absolute error {worst}");
+    }
+
+    #[test]
+    fn gradient_is_one_minus_tanh_squared() {
+        let xs = [-3.0f32, -0.5, 0.0, 0.25, 2.0];
+        let x = Var::from_slice(&xs, 5, &Device::Cpu).unwrap();
+        // A strided (transposed) input goes through the non-contiguous path too.
+        let y = tanh(x.as_tensor()).unwrap();
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let gx = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        for (x, g) in xs.iter().zip(gx) {
+            let want = 1.0 - (*x as f64).tanh().powi(2);
+            assert!((g as f64 - want).abs() < 1e-6, "{g} vs {want}");
+        }
+        let m = Tensor::from_vec(vec![0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6], (2, 3), &Device::Cpu).unwrap().t().unwrap();
+        let y = tanh(&m).unwrap().to_vec2::<f32>().unwrap();
+        assert!((y[2][1] as f64 - 0.6f64.tanh()).abs() < 1e-6);
+    }
+}
