@@ -144,7 +144,10 @@ mod tests {
             let want = 1.0 - (*x as f64).tanh().powi(2);
             assert!((g as f64 - want).abs() < 1e-6, "{g} vs {want}");
         }
-        let m = Tensor::from_vec(vec![0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6], (2, 3), &Device::Cpu).unwrap().t().unwrap();
+        let m = Tensor::from_vec(vec![0.1f32, 0.2, 0.3, 0.4, 0.5, 0.6], (2, 3), &Device::Cpu)
+            .unwrap()
+            .t()
+            .unwrap();
         let y = tanh(&m).unwrap().to_vec2::<f32>().unwrap();
         assert!((y[2][1] as f64 - 0.6f64.tanh()).abs() < 1e-6);
     }
