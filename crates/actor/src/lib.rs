@@ -1,1 +1,306 @@
+//! herd-actor: a stateless actor. It needs only the learner's address (and a token, and a
+//! thread count); everything else comes from `Join`.
+//!
+//! The environments and the policy run on their own thread (one batched forward pass per
+//! vectorised step, sampling on the actor, behaviour log-probs recorded); the async runtime only
+//! moves bytes: a rollout stream out, acknowledgements and weights in. New weights are swapped
+//! in between unrolls without ever waiting for them. When the learner goes away the actor
+//! reconnects with exponential backoff and jitter, joins again (a restarted learner may have a
+//! new run id) and carries on, losing at most the rollout in flight.
 
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use herd_core::policy::{ActBatch, ActorCritic, PolicySpec};
+use herd_core::rollout::{Actions as RolloutActions, Rollout, to_wire};
+use herd_core::vec_env::{Actions, VecEnv};
+use herd_core::wire::{PROTOCOL_VERSION, pb};
+use rand::{Rng, SeedableRng};
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+/// How to run an actor.
+#[derive(Debug, Clone)]
+pub struct ActorOptions {
+    /// The learner's URL, `http://host:port` (or `https://` with TLS).
+    pub learner: String,
+    /// Bearer token sent with every call.
+    pub token: Option<String>,
+    /// PEM CA certificate that signed the learner's certificate (TLS).
+    pub tls_ca: Option<PathBuf>,
+    /// Environment threads (overrides the learner's suggestion when set).
+    pub env_threads: Option<u32>,
+    /// Give up after this many consecutive failed connection attempts (None: never).
+    pub max_attempts: Option<u32>,
+}
+
+/// Why a session with the learner ended.
+enum SessionEnd {
+    /// The run reached its budget: exit.
+    Finished,
+    /// SIGTERM/SIGINT: exit.
+    Shutdown,
+}
+
+/// Runs the actor until the run finishes or a signal arrives.
+pub fn run_actor(opts: ActorOptions) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .thread_name("herd-actor-io")
+        .build()?;
+    rt.block_on(actor_main(opts))
+}
+
+async fn actor_main(opts: ActorOptions) -> Result<()> {
+    let mut delay = Duration::from_millis(100);
+    let mut failures = 0u32;
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(std::process::id() as u64);
+    loop {
+        let started = Instant::now();
+        let outcome = tokio::select! {
+            r = session(&opts) => r,
+            _ = shutdown_signal() => Ok(SessionEnd::Shutdown),
+        };
+        match outcome {
+            Ok(SessionEnd::Finished) => {
+                tracing::info!("the run is finished; exiting");
+                return Ok(());
+            }
+            Ok(SessionEnd::Shutdown) => {
+                tracing::info!("signal received; exiting");
+                return Ok(());
+            }
+            Err(e) => {
+                if started.elapsed() > Duration::from_secs(10) {
+                    // The session worked for a while: start the backoff over.
+                    delay = Duration::from_millis(100);
+                    failures = 0;
+                }
+                failures += 1;
+                if opts.max_attempts.is_some_and(|m| failures >= m) {
+                    return Err(e.context(format!("giving up after {failures} attempts")));
+                }
+                // Full jitter (AWS architecture blog, "Exponential Backoff and Jitter").
+                let sleep = delay.mul_f64(rng.random_range(0.5..1.0));
+                tracing::warn!("learner unavailable ({e:#}); retrying in {sleep:.2?}");
+                tokio::select! {
+                    _ = tokio::time::sleep(sleep) => {}
+                    _ = shutdown_signal() => return Ok(()),
+                }
+                delay = (delay * 2).min(Duration::from_secs(10));
+            }
+        }
+    }
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let (Ok(mut term), Ok(mut int)) =
+            (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
+        {
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+type Client = pb::learner_client::LearnerClient<
+    tonic::service::interceptor::InterceptedService<Channel, TokenInterceptor>,
+>;
+
+/// Adds `authorization: Bearer <token>` to every call.
+#[derive(Clone)]
+struct TokenInterceptor(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for TokenInterceptor {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+async fn connect(opts: &ActorOptions) -> Result<Client> {
+    let mut ep = Endpoint::from_shared(opts.learner.clone())
+        .with_context(|| format!("invalid learner URL {:?}", opts.learner))?
+        .connect_timeout(Duration::from_secs(5))
+        .http2_keep_alive_interval(Duration::from_secs(5))
+        .keep_alive_timeout(Duration::from_secs(10))
+        .keep_alive_while_idle(true);
+    if let Some(ca) = &opts.tls_ca {
+        let pem = std::fs::read(ca).with_context(|| format!("reading {}", ca.display()))?;
+        ep = ep.tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem)))?;
+    }
+    let channel = ep.connect().await.with_context(|| format!("connecting to {}", opts.learner))?;
+    let token = match &opts.token {
+        Some(t) => Some(format!("Bearer {t}").parse().context("the token is not valid ASCII metadata")?),
+        None => None,
+    };
+    Ok(pb::learner_client::LearnerClient::with_interceptor(channel, TokenInterceptor(token))
+        .max_decoding_message_size(256 << 20)
+        .max_encoding_message_size(256 << 20))
+}
+
+async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
+    let mut client = connect(opts).await?;
+    let join = client
+        .join(pb::JoinRequest {
+            protocol_version: PROTOCOL_VERSION,
+            build: format!("herd-actor {}", env!("CARGO_PKG_VERSION")),
+            hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "unknown".into()),
+        })
+        .await
+        .context("join")?
+        .into_inner();
+    let spec =
+        PolicySpec::try_from(join.policy.as_ref().ok_or_else(|| anyhow!("join: no policy architecture"))?)?;
+    tracing::info!(actor_id = join.actor_id, run_id = %join.run_id, env = %join.env_id, "joined");
+
+    let (wtx, mut wrx) = watch::channel::<Option<Arc<pb::Weights>>>(None);
+    let mut weights_stream = client
+        .watch_weights(pb::WatchWeightsRequest { run_id: join.run_id.clone(), have_version: 0 })
+        .await
+        .context("watch weights")?
+        .into_inner();
+    let watcher = tokio::spawn(async move {
+        while let Some(w) = weights_stream.message().await? {
+            if w.checksum_ok() {
+                let _ = wtx.send(Some(Arc::new(w)));
+            } else {
+                tracing::warn!(version = w.version, "weights with a bad checksum ignored");
+            }
+        }
+        Ok::<_, tonic::Status>(())
+    });
+    // The first weights, before acting.
+    wrx.wait_for(|w| w.is_some())
+        .await
+        .map_err(|_| anyhow!("weights stream ended before the first weights"))?;
+
+    let (rtx, rrx) = mpsc::channel::<pb::Rollout>(1);
+    let stop = Arc::new(AtomicBool::new(false));
+    let stepper = {
+        let (stop, join, wrx) = (stop.clone(), join.clone(), wrx.clone());
+        let threads = opts.env_threads.unwrap_or(join.env_threads).max(1);
+        std::thread::Builder::new()
+            .name("herd-actor-step".into())
+            .spawn(move || stepping_loop(&join, spec, threads, wrx, rtx, &stop))?
+    };
+    let result = async {
+        let mut acks =
+            client.stream_rollouts(ReceiverStream::new(rrx)).await.context("stream rollouts")?.into_inner();
+        loop {
+            match acks.message().await {
+                Ok(Some(ack)) if ack.run_finished => return Ok(SessionEnd::Finished),
+                Ok(Some(ack)) if !ack.accepted => {
+                    tracing::debug!(seq = ack.sequence, reason = %ack.reason, "rollout dropped")
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => bail!("the learner closed the rollout stream"),
+                Err(status) => return Err(anyhow!(status).context("rollout stream")),
+            }
+        }
+    }
+    .await;
+    stop.store(true, Ordering::Release);
+    watcher.abort();
+    let stepped = tokio::task::spawn_blocking(move || stepper.join()).await?;
+    match stepped {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) if result.is_err() => tracing::debug!("stepping stopped: {e:#}"),
+        Ok(Err(e)) => return Err(e),
+        Err(_) => bail!("the stepping thread panicked"),
+    }
+    result
+}
+
+/// Collects rollouts until told to stop or the rollout channel closes.
+fn stepping_loop(
+    join: &pb::JoinResponse,
+    spec: PolicySpec,
+    threads: u32,
+    mut weights: watch::Receiver<Option<Arc<pb::Weights>>>,
+    out: mpsc::Sender<pb::Rollout>,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let (t, b, o) = (join.unroll_length as usize, join.num_envs as usize, spec.obs_dim);
+    let mut venv = VecEnv::make(&join.env_id, b, join.seed, threads as usize)?;
+    if venv.obs_dim() != o || *venv.action_space() != spec.action_space {
+        bail!("the learner's policy does not fit {}", join.env_id);
+    }
+    let mut policy = ActorCritic::new(spec.clone(), 0)?;
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(join.seed ^ 0x9e37_79b9_7f4a_7c15);
+    let mut version = 0u64;
+    let continuous = spec.action_space.is_continuous();
+    let a_dim = spec.action_space.flat_dim();
+    let mut act = ActBatch::default();
+    let mut sequence = 0u64;
+    while !stop.load(Ordering::Acquire) {
+        // Swap in the newest weights between unrolls; never wait for them.
+        let newest = weights.borrow_and_update().clone();
+        if let Some(w) = newest.filter(|w| w.version > version) {
+            policy.load_weights(&w.safetensors, &format!("weights v{}", w.version))?;
+            version = w.version;
+        }
+        let mut r = Rollout {
+            actor_id: join.actor_id,
+            sequence,
+            policy_version: version,
+            t,
+            b,
+            obs: Vec::with_capacity((t + 1) * b * o),
+            actions: if continuous {
+                RolloutActions::Continuous(Vec::with_capacity(t * b * a_dim))
+            } else {
+                RolloutActions::Discrete(Vec::with_capacity(t * b))
+            },
+            behaviour_log_probs: Vec::with_capacity(t * b),
+            rewards: Vec::with_capacity(t * b),
+            terminated: Vec::with_capacity(t * b),
+            truncated: Vec::with_capacity(t * b),
+            truncated_final_obs: Vec::new(),
+            episodes: Vec::new(),
+        };
+        for _ in 0..t {
+            r.obs.extend_from_slice(venv.obs());
+            policy.act(venv.obs(), &mut rng, false, &mut act)?;
+            r.behaviour_log_probs.extend_from_slice(&act.log_probs);
+            match &mut r.actions {
+                RolloutActions::Discrete(a) => {
+                    a.extend_from_slice(&act.discrete);
+                    venv.step(Actions::Discrete(&act.discrete))?;
+                }
+                RolloutActions::Continuous(a) => {
+                    a.extend_from_slice(&act.continuous);
+                    venv.step(Actions::Continuous(&act.continuous))?;
+                }
+            }
+            r.rewards.extend_from_slice(venv.rewards());
+            r.terminated.extend_from_slice(venv.terminated());
+            r.truncated.extend_from_slice(venv.truncated());
+            for i in 0..b {
+                if venv.truncated()[i] && !venv.terminated()[i] {
+                    if let Some(f) = venv.final_obs(i) {
+                        r.truncated_final_obs.extend_from_slice(f);
+                    }
+                }
+            }
+            r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
+        }
+        r.obs.extend_from_slice(venv.obs());
+        if out.blocking_send(to_wire(&r, &join.run_id, o)).is_err() {
+            return Ok(());
+        }
+        sequence += 1;
+    }
+    Ok(())
+}

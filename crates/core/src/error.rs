@@ -42,6 +42,10 @@ pub enum HerdError {
     #[error("{path}: {detail}")]
     Format { path: String, detail: String },
 
+    /// A protocol message whose field is missing, malformed or inconsistent.
+    #[error("{field}: {detail}")]
+    Wire { field: String, detail: String },
+
     /// File system errors, with the path.
     #[error("{path}: {source}")]
     Io { path: String, source: std::io::Error },
@@ -58,6 +62,11 @@ impl HerdError {
     /// A [`HerdError::Shape`] for `op`.
     pub fn shape(op: &'static str, detail: impl Into<String>) -> Self {
         HerdError::Shape { op, detail: detail.into() }
+    }
+
+    /// A [`HerdError::Wire`] for a message field.
+    pub fn wire(field: impl Into<String>, detail: impl Into<String>) -> Self {
+        HerdError::Wire { field: field.into(), detail: detail.into() }
     }
 
     /// A [`HerdError::Format`] for the file at `path`.

@@ -15,9 +15,11 @@ pub mod nstep;
 pub mod optim;
 pub mod policy;
 pub mod ppo_loss;
+pub mod rollout;
 pub mod spaces;
 pub mod vec_env;
 pub mod vtrace;
+pub mod wire;
 
 pub use env::{Action, Env, EnvSpec, StepOutcome, make};
 pub use error::{HerdError, Result};

@@ -1,6 +1,20 @@
 //! herd-learner: the learner role and the `herd` command-line tool.
 //!
-//! The distributed learner (gRPC service, trainer thread, checkpoints) is the next milestone;
-//! this crate currently holds the benchmark harness behind `herd bench`.
+//! - [`config`]: the TOML training configuration with `--set` overrides.
+//! - [`convert`]: validation of incoming rollouts (the boundary).
+//! - [`impala`]: the synchronous IMPALA learner core, `learn(batch) -> metrics`.
+//! - [`service`]: thin gRPC handlers; [`run`]: server, trainer thread, checkpoints, shutdown.
+//! - [`checkpoint`], [`state`]: what a run persists; [`bench`]: `herd bench`.
 
 pub mod bench;
+pub mod checkpoint;
+pub mod cli;
+pub mod config;
+pub mod convert;
+pub mod error;
+pub mod impala;
+pub mod prometheus;
+pub mod run;
+pub mod service;
+pub mod state;
+pub mod tensorboard;

@@ -3,6 +3,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use herd_learner::bench::{BenchOptions, run_suite};
+use herd_learner::cli::{EvalArgs, LearnerArgs, StatusArgs, TrainArgs};
 
 /// mimalloc instead of glibc's malloc: Candle allocates a fresh buffer for every tensor op,
 /// and glibc returns freed top-of-heap memory to the OS and faults it back in on the next op
@@ -21,6 +22,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Train: a learner and the configured actors as separate processes on loopback.
+    Train(TrainArgs),
+    /// Deterministic evaluation of a run directory or a policy file.
+    Eval(EvalArgs),
+    /// Print a running learner's status.
+    Status(StatusArgs),
     /// Run a micro-benchmark suite: envs, advantage, policy (or all).
     Bench {
         /// Which suite.
@@ -36,11 +43,44 @@ enum Command {
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
+    /// Run the learner role in this process (as `herd-learner`).
+    Learner(LearnerArgs),
+    /// Run the actor role in this process (as `herd-actor`).
+    Actor(ActorArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ActorArgs {
+    /// The learner's URL.
+    #[arg(long, env = "HERD_LEARNER")]
+    learner: String,
+    /// Environment variable holding the bearer token.
+    #[arg(long, default_value = "HERD_TOKEN")]
+    token_env: String,
+    /// PEM CA certificate for a TLS learner.
+    #[arg(long)]
+    tls_ca: Option<std::path::PathBuf>,
+    /// Environment threads (default: the learner's suggestion).
+    #[arg(long)]
+    env_threads: Option<u32>,
 }
 
 fn main() -> Result<()> {
+    // SAFETY: first statement of main, before any other thread exists.
+    unsafe { herd_core::policy::set_matmul_threads(1) };
+    herd_learner::cli::init_logging();
     let cli = Cli::parse();
     match cli.command {
+        Command::Train(a) => {
+            let s = herd_learner::cli::train_main(a)?;
+            if !s.solved {
+                std::process::exit(2);
+            }
+        }
+        Command::Eval(a) => {
+            herd_learner::cli::eval_main(a)?;
+        }
+        Command::Status(a) => herd_learner::cli::status_main(a)?,
         Command::Bench { suite, json, repeat_seconds, repeats } => {
             let opts = BenchOptions { repeat_seconds, repeats, json };
             let suites: &[&str] =
@@ -49,6 +89,14 @@ fn main() -> Result<()> {
                 run_suite(s, &opts)?;
             }
         }
+        Command::Learner(a) => herd_learner::cli::learner_main(a)?,
+        Command::Actor(a) => herd_actor::run_actor(herd_actor::ActorOptions {
+            learner: a.learner,
+            token: std::env::var(&a.token_env).ok(),
+            tls_ca: a.tls_ca,
+            env_threads: a.env_threads,
+            max_attempts: None,
+        })?,
     }
     Ok(())
 }

@@ -1,0 +1,15 @@
+//! `herd-learner --config CONFIG --listen ADDR [--run-dir DIR] [--resume] [--set KEY=VALUE]...`
+
+use anyhow::Result;
+use clap::Parser;
+use herd_learner::cli::{LearnerArgs, learner_main};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() -> Result<()> {
+    // SAFETY: first statement of main, before any other thread exists.
+    unsafe { herd_core::policy::set_matmul_threads(1) };
+    herd_learner::cli::init_logging();
+    learner_main(LearnerArgs::parse())
+}

@@ -1,0 +1,469 @@
+//! The training configuration: TOML, one struct per concern, every field documented, unknown
+//! keys rejected, values validated once at load with messages naming the key and the range.
+//!
+//! `--set KEY=VALUE` overrides any key by its dotted path (`impala.lr=3e-4`,
+//! `actors.count=4`, `seed=7`): the value is read as a TOML literal (a bare word is taken as a
+//! string), applied to the parsed document, and the whole document is then deserialised and
+//! validated as if it had been written in the file.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::LearnerError;
+
+/// Which learning algorithm the learner runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Algo {
+    /// IMPALA: V-trace off-policy actor-critic (Espeholt et al. 2018).
+    Impala,
+}
+
+/// Everything a run needs. Written back, resolved, into the run directory as `config.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The learning algorithm.
+    pub algo: Algo,
+    /// Gymnasium id of the environment (see `herd_core::env::REGISTRY`).
+    pub env_id: String,
+    /// Seed of the whole run: policy init, actors' environments and sampling.
+    pub seed: u64,
+    /// Training stops after this many environment steps (transitions trained on).
+    pub total_env_steps: u64,
+    /// Actor processes and what each one runs.
+    #[serde(default)]
+    pub actors: ActorsConfig,
+    /// The policy network.
+    #[serde(default)]
+    pub policy: PolicyConfig,
+    /// IMPALA's hyperparameters.
+    #[serde(default)]
+    pub impala: ImpalaConfig,
+    /// The learner's queue, weight publishing and checkpoints.
+    #[serde(default)]
+    pub learner: LearnerConfig,
+    /// The gRPC server.
+    #[serde(default)]
+    pub server: ServerConfig,
+}
+
+/// Actors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorsConfig {
+    /// Actor processes `herd train` starts (separate machines start their own).
+    pub count: u32,
+    /// Environments per actor, stepped as one VecEnv (a rollout's B).
+    pub num_envs: u32,
+    /// Steps per rollout (T). IMPALA's paper uses 20 (Atari) to 100.
+    pub unroll_length: u32,
+    /// Threads each actor steps its environments on.
+    pub env_threads: u32,
+}
+
+impl Default for ActorsConfig {
+    fn default() -> Self {
+        Self { count: 2, num_envs: 16, unroll_length: 32, env_threads: 1 }
+    }
+}
+
+/// Nonlinearity of the hidden layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActivationName {
+    Tanh,
+    Relu,
+}
+
+/// The actor-critic network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Hidden layer widths (CleanRL: `[64, 64]`).
+    pub hidden: Vec<usize>,
+    /// Hidden nonlinearity (CleanRL: tanh).
+    pub activation: ActivationName,
+    /// One torso with policy and value heads instead of two networks (faster, IMPALA-style).
+    pub shared_torso: bool,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self { hidden: vec![64, 64], activation: ActivationName::Tanh, shared_torso: false }
+    }
+}
+
+/// Which optimiser.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OptimizerName {
+    /// Adam (ε = `adam_eps`).
+    Adam,
+    /// RMSProp as TorchBeast's IMPALA (α = `rmsprop_alpha`, ε = `rmsprop_eps`).
+    Rmsprop,
+}
+
+/// How the learning rate changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ScheduleName {
+    /// Constant.
+    Constant,
+    /// Linear decay to 0 over `total_env_steps` (TorchBeast's IMPALA default).
+    Linear,
+}
+
+/// IMPALA (Espeholt et al. 2018) hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImpalaConfig {
+    /// Discount γ.
+    pub gamma: f64,
+    /// Learning rate.
+    pub lr: f64,
+    /// Learning-rate schedule.
+    pub lr_schedule: ScheduleName,
+    /// Optimiser.
+    pub optimizer: OptimizerName,
+    /// Adam's ε.
+    pub adam_eps: f64,
+    /// RMSProp's smoothing constant α.
+    pub rmsprop_alpha: f64,
+    /// RMSProp's ε.
+    pub rmsprop_eps: f64,
+    /// Weight of the baseline (value) loss ½(v_s − V(x_s))² (paper: 0.5).
+    pub baseline_coef: f64,
+    /// Weight of the entropy bonus.
+    pub entropy_coef: f64,
+    /// Global gradient-norm clip (TorchBeast: 40).
+    pub max_grad_norm: f64,
+    /// V-trace ρ̄ (paper: 1).
+    pub clip_rho_threshold: f64,
+    /// V-trace ρ̄ of the policy-gradient term (paper: 1).
+    pub clip_pg_rho_threshold: f64,
+    /// V-trace c̄ (paper: 1).
+    pub clip_c_threshold: f64,
+    /// V-trace λ (Remark 1; 1 is the paper's eq. 1).
+    pub lambda: f64,
+    /// Rollouts concatenated into one learner batch.
+    pub batch_rollouts: u32,
+}
+
+impl Default for ImpalaConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            lr: 1e-3,
+            lr_schedule: ScheduleName::Constant,
+            optimizer: OptimizerName::Adam,
+            adam_eps: 1e-5,
+            rmsprop_alpha: 0.99,
+            rmsprop_eps: 0.01,
+            baseline_coef: 0.5,
+            entropy_coef: 0.01,
+            max_grad_norm: 40.0,
+            clip_rho_threshold: 1.0,
+            clip_pg_rho_threshold: 1.0,
+            clip_c_threshold: 1.0,
+            lambda: 1.0,
+            batch_rollouts: 1,
+        }
+    }
+}
+
+/// The learner's queue, weights and checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Validated rollouts waiting for the trainer; when full, actors wait (backpressure).
+    pub queue_capacity: u32,
+    /// Rollouts from weights more than this many versions old are dropped and counted.
+    pub max_policy_lag: u64,
+    /// New weights are published every this many updates.
+    pub publish_every: u32,
+    /// A checkpoint is written every this many seconds of training (and at the end).
+    pub checkpoint_every_seconds: f64,
+    /// Checkpoints kept on disk (the newest ones).
+    pub keep_checkpoints: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            queue_capacity: 8,
+            max_policy_lag: 16,
+            publish_every: 1,
+            checkpoint_every_seconds: 30.0,
+            keep_checkpoints: 3,
+        }
+    }
+}
+
+/// The gRPC server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Largest accepted message, bytes; larger rollouts are refused with OUT_OF_RANGE.
+    pub max_message_bytes: u64,
+    /// HTTP/2 keepalive ping interval, seconds.
+    pub keepalive_interval_seconds: f64,
+    /// A connection whose keepalive ping is not answered within this many seconds is closed.
+    pub keepalive_timeout_seconds: f64,
+    /// Name of the environment variable holding the bearer token every call must carry
+    /// (none: no authentication). The token itself never goes in a config file.
+    pub auth_token_env: Option<String>,
+    /// PEM certificate chain for TLS (with `tls_key`); none: plaintext.
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS.
+    pub tls_key: Option<PathBuf>,
+    /// Address of the Prometheus `/metrics` endpoint (none: not served).
+    pub metrics_listen: Option<String>,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 16 << 20,
+            keepalive_interval_seconds: 10.0,
+            keepalive_timeout_seconds: 20.0,
+            auth_token_env: None,
+            tls_cert: None,
+            tls_key: None,
+            metrics_listen: None,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads `path`, applies `overrides` (`KEY=VALUE`), and validates.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, LearnerError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| LearnerError::Config(format!("{}: {e}", path.display())))?;
+        Self::parse(&text, overrides).map_err(|e| match e {
+            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// Parses TOML text, applies `overrides`, and validates.
+    pub fn parse(text: &str, overrides: &[String]) -> Result<Self, LearnerError> {
+        let mut doc: toml::Table = toml::from_str(text).map_err(|e| LearnerError::Config(e.to_string()))?;
+        for o in overrides {
+            apply_override(&mut doc, o)?;
+        }
+        let cfg: TrainConfig = toml::Value::Table(doc)
+            .try_into()
+            .map_err(|e: toml::de::Error| LearnerError::Config(e.message().to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The resolved configuration as TOML.
+    pub fn to_toml(&self) -> Result<String, LearnerError> {
+        toml::to_string_pretty(self).map_err(|e| LearnerError::Config(format!("cannot write config: {e}")))
+    }
+
+    /// Checks every value against its allowed range.
+    pub fn validate(&self) -> Result<(), LearnerError> {
+        let mut errors = Vec::new();
+        let mut check = |ok: bool, key: &str, value: String, allowed: &str| {
+            if !ok {
+                errors.push(format!("{key} = {value}: must be {allowed}"));
+            }
+        };
+        check(
+            herd_core::env::spec(&self.env_id).is_ok(),
+            "env_id",
+            format!("{:?}", self.env_id),
+            &format!(
+                "one of {}",
+                herd_core::env::REGISTRY.iter().map(|s| s.id).collect::<Vec<_>>().join(", ")
+            ),
+        );
+        check(self.total_env_steps > 0, "total_env_steps", self.total_env_steps.to_string(), ">= 1");
+        let a = &self.actors;
+        check((1..=1024).contains(&a.count), "actors.count", a.count.to_string(), "in [1, 1024]");
+        check((1..=65536).contains(&a.num_envs), "actors.num_envs", a.num_envs.to_string(), "in [1, 65536]");
+        check(
+            (1..=10_000).contains(&a.unroll_length),
+            "actors.unroll_length",
+            a.unroll_length.to_string(),
+            "in [1, 10000]",
+        );
+        check(
+            (1..=256).contains(&a.env_threads),
+            "actors.env_threads",
+            a.env_threads.to_string(),
+            "in [1, 256]",
+        );
+        let p = &self.policy;
+        check(
+            !p.hidden.is_empty() || !p.shared_torso,
+            "policy.hidden",
+            format!("{:?}", p.hidden),
+            "non-empty with a shared torso",
+        );
+        check(
+            p.hidden.iter().all(|&h| (1..=65536).contains(&h)),
+            "policy.hidden",
+            format!("{:?}", p.hidden),
+            "widths in [1, 65536]",
+        );
+        let i = &self.impala;
+        let unit = |x: f64| (0.0..=1.0).contains(&x);
+        check(unit(i.gamma), "impala.gamma", i.gamma.to_string(), "in [0, 1]");
+        check(i.lr > 0.0 && i.lr <= 1.0, "impala.lr", i.lr.to_string(), "in (0, 1]");
+        check(i.adam_eps > 0.0, "impala.adam_eps", i.adam_eps.to_string(), "> 0");
+        check(
+            (0.0..1.0).contains(&i.rmsprop_alpha),
+            "impala.rmsprop_alpha",
+            i.rmsprop_alpha.to_string(),
+            "in [0, 1)",
+        );
+        check(i.rmsprop_eps > 0.0, "impala.rmsprop_eps", i.rmsprop_eps.to_string(), "> 0");
+        check(
+            i.baseline_coef >= 0.0 && i.baseline_coef.is_finite(),
+            "impala.baseline_coef",
+            i.baseline_coef.to_string(),
+            ">= 0",
+        );
+        check(
+            i.entropy_coef >= 0.0 && i.entropy_coef.is_finite(),
+            "impala.entropy_coef",
+            i.entropy_coef.to_string(),
+            ">= 0",
+        );
+        check(i.max_grad_norm > 0.0, "impala.max_grad_norm", i.max_grad_norm.to_string(), "> 0");
+        for (k, v) in [
+            ("impala.clip_rho_threshold", i.clip_rho_threshold),
+            ("impala.clip_pg_rho_threshold", i.clip_pg_rho_threshold),
+            ("impala.clip_c_threshold", i.clip_c_threshold),
+        ] {
+            check(v > 0.0, k, v.to_string(), "> 0");
+        }
+        check(unit(i.lambda), "impala.lambda", i.lambda.to_string(), "in [0, 1]");
+        check(
+            (1..=1024).contains(&i.batch_rollouts),
+            "impala.batch_rollouts",
+            i.batch_rollouts.to_string(),
+            "in [1, 1024]",
+        );
+        let l = &self.learner;
+        check(
+            (1..=4096).contains(&l.queue_capacity),
+            "learner.queue_capacity",
+            l.queue_capacity.to_string(),
+            "in [1, 4096]",
+        );
+        check(l.publish_every >= 1, "learner.publish_every", l.publish_every.to_string(), ">= 1");
+        check(
+            l.checkpoint_every_seconds > 0.0,
+            "learner.checkpoint_every_seconds",
+            l.checkpoint_every_seconds.to_string(),
+            "> 0",
+        );
+        check(l.keep_checkpoints >= 1, "learner.keep_checkpoints", l.keep_checkpoints.to_string(), ">= 1");
+        let s = &self.server;
+        check(
+            (1024..=1 << 31).contains(&s.max_message_bytes),
+            "server.max_message_bytes",
+            s.max_message_bytes.to_string(),
+            "in [1024, 2^31]",
+        );
+        check(
+            s.keepalive_interval_seconds > 0.0,
+            "server.keepalive_interval_seconds",
+            s.keepalive_interval_seconds.to_string(),
+            "> 0",
+        );
+        check(
+            s.keepalive_timeout_seconds > 0.0,
+            "server.keepalive_timeout_seconds",
+            s.keepalive_timeout_seconds.to_string(),
+            "> 0",
+        );
+        check(
+            s.tls_cert.is_some() == s.tls_key.is_some(),
+            "server.tls_cert/tls_key",
+            "one of them".into(),
+            "both set or both unset",
+        );
+        if errors.is_empty() { Ok(()) } else { Err(LearnerError::Config(errors.join("; "))) }
+    }
+
+    /// The mean return at which the run counts as solved.
+    pub fn solve_threshold(&self) -> f64 {
+        herd_core::env::spec(&self.env_id).map(|s| s.solve_threshold).unwrap_or(f64::INFINITY)
+    }
+}
+
+/// Applies one `a.b.c=value` override to a parsed document.
+fn apply_override(doc: &mut toml::Table, o: &str) -> Result<(), LearnerError> {
+    let (key, raw) =
+        o.split_once('=').ok_or_else(|| LearnerError::Config(format!("--set {o:?}: expected KEY=VALUE")))?;
+    let key = key.trim();
+    // A TOML literal (number, bool, array, quoted string); anything else is a bare string.
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(LearnerError::Config(format!("--set {o:?}: empty key component")));
+    }
+    let mut table = doc;
+    for p in &parts[..parts.len() - 1] {
+        let entry = table.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry
+            .as_table_mut()
+            .ok_or_else(|| LearnerError::Config(format!("--set {o:?}: {p} is not a table")))?;
+    }
+    table.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = "algo = \"impala\"\nenv_id = \"CartPole-v1\"\nseed = 1\ntotal_env_steps = 1000\n";
+
+    #[test]
+    fn defaults_fill_in_and_overrides_reach_every_level() {
+        let c = TrainConfig::parse(MINIMAL, &[]).unwrap();
+        assert_eq!(c.actors, ActorsConfig::default());
+        let c = TrainConfig::parse(
+            MINIMAL,
+            &[
+                "seed=7".into(),
+                "total_env_steps=5000".into(),
+                "impala.lr=3e-4".into(),
+                "policy.hidden=[32, 32]".into(),
+                "server.auth_token_env=HERD_TOKEN".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!((c.seed, c.total_env_steps, c.impala.lr), (7, 5000, 3e-4));
+        assert_eq!(c.policy.hidden, vec![32, 32]);
+        assert_eq!(c.server.auth_token_env.as_deref(), Some("HERD_TOKEN"));
+        // The resolved TOML parses back to the same config.
+        assert_eq!(TrainConfig::parse(&c.to_toml().unwrap(), &[]).unwrap(), c);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_name_the_key() {
+        let e = TrainConfig::parse(MINIMAL, &["impala.gama=0.9".into()]).unwrap_err().to_string();
+        assert!(e.contains("gama"), "{e}");
+        let e = TrainConfig::parse(&format!("{MINIMAL}bogus = 1\n"), &[]).unwrap_err().to_string();
+        assert!(e.contains("bogus"), "{e}");
+        let e = TrainConfig::parse(MINIMAL, &["impala.gamma=1.5".into()]).unwrap_err().to_string();
+        assert!(e.contains("impala.gamma = 1.5") && e.contains("[0, 1]"), "{e}");
+        let e = TrainConfig::parse(MINIMAL, &["env_id=CartPole-v0".into()]).unwrap_err().to_string();
+        assert!(e.contains("env_id") && e.contains("CartPole-v1"), "{e}");
+        let e = TrainConfig::parse(MINIMAL, &["actors.count=0".into()]).unwrap_err().to_string();
+        assert!(e.contains("actors.count = 0"), "{e}");
+        assert!(TrainConfig::parse(MINIMAL, &["novalue".into()]).is_err());
+    }
+}

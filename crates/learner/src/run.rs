@@ -1,0 +1,506 @@
+//! Running a learner: the gRPC server on the async runtime, the trainer on its own thread,
+//! the bounded queue between them, periodic and final checkpoints, metrics, and shutdown on
+//! SIGTERM/SIGINT or when the step budget is reached.
+
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use herd_core::policy::PolicySpec;
+use herd_core::rollout::Rollout;
+use herd_core::wire::pb;
+use tokio::sync::{mpsc, watch};
+use tonic::transport::{Identity, Server, ServerTlsConfig};
+
+use crate::checkpoint;
+use crate::config::{ActivationName, TrainConfig};
+use crate::convert::RolloutShape;
+use crate::error::{LearnerError, Result, io_err};
+use crate::impala::ImpalaLearner;
+use crate::service::{JoinTemplate, LearnerService, auth_interceptor};
+use crate::state::{LiveStats, RunState};
+
+/// State shared by the service, the trainer and `Status`.
+#[derive(Debug, Default)]
+pub struct Shared {
+    state: Mutex<RunState>,
+    live: Mutex<LiveStats>,
+    pub weights_version: AtomicU64,
+    pub connected: AtomicU32,
+    pub finished: AtomicBool,
+    pub env_id: String,
+    pub algo: String,
+    started: Mutex<Option<Instant>>,
+}
+
+impl Shared {
+    /// The run's counters (never held across an `.await`).
+    pub fn state(&self) -> MutexGuard<'_, RunState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn live(&self) -> MutexGuard<'_, LiveStats> {
+        self.live.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Seconds trained, summed over resumes.
+    pub fn wall_seconds(&self) -> f64 {
+        let before = self.state().wall_seconds_before;
+        let started = *self.started.lock().unwrap_or_else(|p| p.into_inner());
+        before + started.map_or(0.0, |s| s.elapsed().as_secs_f64())
+    }
+
+    /// The `Status` answer.
+    pub fn status(&self) -> pb::StatusResponse {
+        let wall = self.wall_seconds();
+        let st = self.state().clone();
+        let live = self.live().clone();
+        pb::StatusResponse {
+            run_id: st.run_id.clone(),
+            env_id: self.env_id.clone(),
+            algo: self.algo.clone(),
+            env_steps: st.env_steps,
+            sps: live.sps,
+            updates: st.updates,
+            policy_version: self.weights_version.load(Ordering::Acquire),
+            connected_actors: self.connected.load(Ordering::Acquire),
+            policy_lag_mean: if live.lag_count == 0 { 0.0 } else { live.lag_sum / live.lag_count as f64 },
+            policy_lag_max: live.lag_max,
+            rollouts_accepted: st.rollouts_accepted,
+            rejected: st
+                .rejected
+                .iter()
+                .map(|(k, v)| pb::ReasonCount { reason: k.clone(), count: *v })
+                .collect(),
+            mean_return_last20: st.mean_recent_return(),
+            episodes: st.episodes,
+            queue_depth: live.queue_depth,
+            wall_seconds: wall,
+            finished: self.finished.load(Ordering::Acquire),
+        }
+    }
+}
+
+/// How to run a learner.
+#[derive(Debug, Clone)]
+pub struct LearnerOptions {
+    pub config: TrainConfig,
+    pub listen: SocketAddr,
+    pub run_dir: PathBuf,
+    pub resume: bool,
+}
+
+/// What a finished run reports (also written as `summary.json`).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Summary {
+    pub run_id: String,
+    pub env_id: String,
+    pub algo: String,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub wall_seconds: f64,
+    pub sps: f64,
+    pub solved: bool,
+    pub solved_at_env_steps: Option<u64>,
+    pub solved_at_seconds: Option<f64>,
+    pub final_mean_return: Option<f64>,
+    pub episodes: u64,
+    pub rollouts_accepted: u64,
+    pub rejected: std::collections::BTreeMap<String, u64>,
+}
+
+/// The policy architecture a config asks for on its environment.
+pub fn policy_spec(cfg: &TrainConfig) -> Result<PolicySpec> {
+    let env = herd_core::make(&cfg.env_id, 0)?;
+    use herd_core::Env;
+    let mut spec = PolicySpec::new(env.obs_dim(), env.action_space());
+    spec.hidden = cfg.policy.hidden.clone();
+    spec.activation = match cfg.policy.activation {
+        ActivationName::Tanh => herd_core::policy::Activation::Tanh,
+        ActivationName::Relu => herd_core::policy::Activation::Relu,
+    };
+    spec.shared_torso = cfg.policy.shared_torso;
+    Ok(spec)
+}
+
+fn new_run_id(seed: u64) -> String {
+    let nanos =
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    format!("{:016x}", (nanos as u64) ^ seed.rotate_left(32) ^ (std::process::id() as u64) << 17)
+}
+
+/// Runs a learner until the budget is reached or a signal arrives. Blocks; builds its own
+/// runtime. `on_listening` is called with the bound address once the server accepts calls.
+pub fn run_learner(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> Result<Summary> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .thread_name("herd-learner-io")
+        .build()
+        .map_err(|e| LearnerError::Transport(e.to_string()))?;
+    rt.block_on(serve(opts, on_listening))
+}
+
+async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> Result<Summary> {
+    let cfg = opts.config.clone();
+    let run_dir = opts.run_dir.clone();
+    std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
+    let config_toml = cfg.to_toml()?;
+    herd_core::policy::params::write_atomic(&run_dir.join("config.toml"), config_toml.as_bytes())?;
+
+    let spec = policy_spec(&cfg)?;
+    let mut learner = ImpalaLearner::new(spec.clone(), cfg.impala.clone(), cfg.seed)?;
+    let mut state = RunState::default();
+    if opts.resume {
+        match checkpoint::list(&run_dir)?.last() {
+            Some(dir) => {
+                state = checkpoint::load(dir, &mut learner)?;
+                tracing::info!(checkpoint = %dir.display(), env_steps = state.env_steps, updates = state.updates, "resumed");
+            }
+            None => {
+                tracing::warn!(run_dir = %run_dir.display(), "--resume: no checkpoint yet, starting a new run")
+            }
+        }
+    }
+    if state.run_id.is_empty() {
+        state.run_id = new_run_id(cfg.seed);
+    }
+    // Publish the current weights as a new version, so a resumed learner's actors pick them up.
+    state.weights_version += 1;
+    let first = Arc::new(pb::Weights::new(state.weights_version, learner.policy.to_bytes()?));
+    let (weights_tx, weights_rx) = watch::channel(first);
+
+    let shared = Arc::new(Shared {
+        weights_version: AtomicU64::new(state.weights_version),
+        env_id: cfg.env_id.clone(),
+        algo: "impala".into(),
+        ..Default::default()
+    });
+    let run_id = state.run_id.clone();
+    *shared.state() = state;
+    *shared.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+
+    let (queue_tx, queue_rx) = mpsc::channel::<Rollout>(cfg.learner.queue_capacity as usize);
+    let template = JoinTemplate {
+        env_id: cfg.env_id.clone(),
+        num_envs: cfg.actors.num_envs,
+        unroll_length: cfg.actors.unroll_length,
+        seed: cfg.seed,
+        policy: (&spec).into(),
+        max_policy_lag: cfg.learner.max_policy_lag,
+        env_threads: cfg.actors.env_threads,
+        algo: "impala".into(),
+    };
+    let shape = RolloutShape {
+        run_id: run_id.clone(),
+        t: cfg.actors.unroll_length as usize,
+        b: cfg.actors.num_envs as usize,
+        obs_dim: spec.obs_dim,
+        action_space: spec.action_space.clone(),
+    };
+    let service = LearnerService {
+        shared: shared.clone(),
+        queue: queue_tx,
+        weights: weights_rx,
+        template: Arc::new(template),
+        shape: Arc::new(shape),
+    };
+
+    let token = match &cfg.server.auth_token_env {
+        Some(var) => Some(std::env::var(var).map_err(|_| {
+            LearnerError::Config(format!(
+                "server.auth_token_env = {var:?}: that environment variable is not set"
+            ))
+        })?),
+        None => None,
+    };
+    let max = cfg.server.max_message_bytes as usize;
+    let grpc = pb::learner_server::LearnerServer::new(service)
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max.max(64 << 20));
+    let grpc =
+        tonic::service::interceptor::InterceptedService::new(grpc, auth_interceptor(token, shared.clone()));
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<pb::learner_server::LearnerServer<LearnerService>>().await;
+
+    let listener = tokio::net::TcpListener::bind(opts.listen)
+        .await
+        .map_err(|e| LearnerError::Transport(format!("bind {}: {e}", opts.listen)))?;
+    let addr = listener.local_addr().map_err(|e| LearnerError::Transport(e.to_string()))?;
+
+    let mut server = Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs_f64(cfg.server.keepalive_interval_seconds)))
+        .http2_keepalive_timeout(Some(Duration::from_secs_f64(cfg.server.keepalive_timeout_seconds)));
+    if let (Some(cert), Some(key)) = (&cfg.server.tls_cert, &cfg.server.tls_key) {
+        let cert_pem = std::fs::read(cert).map_err(io_err(cert))?;
+        let key_pem = std::fs::read(key).map_err(io_err(key))?;
+        server = server
+            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert_pem, key_pem)))
+            .map_err(|e| LearnerError::Transport(format!("TLS: {e}")))?;
+    }
+
+    // Set once, by the trainer (budget reached, or an error) or by a signal.
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let stop_tx = Arc::new(stop_tx);
+    let trainer = {
+        let (shared, stop, cfg, run_dir, toml) =
+            (shared.clone(), stop_tx.clone(), cfg.clone(), run_dir.clone(), config_toml.clone());
+        let stop_rx = stop_rx.clone();
+        let handle = tokio::runtime::Handle::current();
+        std::thread::Builder::new()
+            .name("herd-trainer".into())
+            .spawn(move || {
+                trainer_loop(
+                    learner,
+                    queue_rx,
+                    weights_tx,
+                    shared,
+                    (stop, stop_rx),
+                    cfg,
+                    run_dir,
+                    toml,
+                    handle,
+                )
+            })
+            .map_err(|e| LearnerError::Transport(e.to_string()))?
+    };
+
+    let shutdown = {
+        let (stop_tx, mut stop_rx) = (stop_tx.clone(), stop_rx.clone());
+        async move {
+            tokio::select! {
+                _ = shutdown_signal() => {
+                    tracing::info!("signal received: final checkpoint and exit");
+                    let _ = stop_tx.send(true);
+                }
+                _ = stop_rx.wait_for(|s| *s) => {}
+            }
+        }
+    };
+    // Graceful shutdown waits for open streams; an actor that never hangs up gets 5 s.
+    let hard_stop = {
+        let mut stop_rx = stop_rx.clone();
+        async move {
+            let _ = stop_rx.wait_for(|s| *s).await;
+            tokio::time::sleep(Duration::from_secs(5)).await;
+        }
+    };
+    on_listening(addr);
+    tracing::info!(%addr, run_id = %run_id, "learner listening");
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let serving =
+        server.add_service(health).add_service(grpc).serve_with_incoming_shutdown(incoming, shutdown);
+    let served = tokio::select! {
+        r = serving => r,
+        _ = hard_stop => Ok(()),
+    };
+    // Whatever ended the server, the trainer stops and writes its final checkpoint.
+    shared.finished.store(true, Ordering::Release);
+    let _ = stop_tx.send(true);
+    let summary = tokio::task::spawn_blocking(move || trainer.join())
+        .await
+        .map_err(|e| LearnerError::Transport(e.to_string()))?
+        .map_err(|_| LearnerError::Transport("the trainer thread panicked".into()))??;
+    served.map_err(|e| LearnerError::Transport(e.to_string()))?;
+    Ok(summary)
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        if let (Ok(mut term), Ok(mut int)) =
+            (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
+        {
+            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// Metrics written once per reporting window.
+struct Reporter {
+    csv: std::fs::File,
+    last_time: Instant,
+    last_steps: u64,
+}
+
+impl Reporter {
+    fn new(run_dir: &Path) -> Result<Self> {
+        let path = run_dir.join("metrics.csv");
+        let fresh = !path.exists();
+        let mut csv =
+            std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io_err(&path))?;
+        if fresh {
+            writeln!(csv, "wall_seconds,env_steps,updates,sps,mean_return_last20,episodes,policy_loss,baseline_loss,entropy,grad_norm,learning_rate,policy_lag_mean,queue_depth")
+                .map_err(io_err(&path))?;
+        }
+        Ok(Self { csv, last_time: Instant::now(), last_steps: 0 })
+    }
+}
+
+#[allow(clippy::too_many_arguments)] // the trainer's whole world, moved into its thread once
+fn trainer_loop(
+    mut learner: ImpalaLearner,
+    mut queue: mpsc::Receiver<Rollout>,
+    weights: watch::Sender<Arc<pb::Weights>>,
+    shared: Arc<Shared>,
+    (stop, mut stop_rx): (Arc<watch::Sender<bool>>, watch::Receiver<bool>),
+    cfg: TrainConfig,
+    run_dir: PathBuf,
+    config_toml: String,
+    rt: tokio::runtime::Handle,
+) -> Result<Summary> {
+    let threshold = cfg.solve_threshold();
+    let keep = cfg.learner.keep_checkpoints as usize;
+    let mut reporter = Reporter::new(&run_dir)?;
+    reporter.last_steps = shared.state().env_steps;
+    let mut last_ckpt = Instant::now();
+    let batch_n = cfg.impala.batch_rollouts as usize;
+    let mut batch: Vec<Rollout> = Vec::with_capacity(batch_n);
+    let outcome: Result<()> = (|| {
+        loop {
+            if shared.finished.load(Ordering::Acquire) {
+                return Ok(());
+            }
+            let next = rt.block_on(async {
+                tokio::select! {
+                    r = queue.recv() => r,
+                    _ = stop_rx.wait_for(|s| *s) => None,
+                }
+            });
+            let Some(r) = next else { return Ok(()) };
+            let version = shared.weights_version.load(Ordering::Acquire);
+            let lag = version.saturating_sub(r.policy_version);
+            if lag > cfg.learner.max_policy_lag {
+                shared.state().reject("stale");
+                continue;
+            }
+            {
+                let mut live = shared.live();
+                live.lag_sum += lag as f64;
+                live.lag_count += 1;
+                live.lag_max = live.lag_max.max(lag);
+                live.queue_depth = queue.len() as u32;
+            }
+            batch.push(r);
+            if batch.len() < batch_n {
+                continue;
+            }
+            let progress = shared.state().env_steps as f64 / cfg.total_env_steps as f64;
+            let metrics = learner.learn(&batch, progress)?;
+            let seconds = shared.wall_seconds();
+            let (updates, env_steps, done) = {
+                let mut st = shared.state();
+                st.updates += 1;
+                st.env_steps += metrics.env_steps;
+                let steps = st.env_steps;
+                for r in &batch {
+                    for &(ret, _) in &r.episodes {
+                        if st.record_episode(ret, threshold, steps, seconds) {
+                            tracing::info!(
+                                env_steps = steps,
+                                seconds,
+                                "solved: mean of the last 20 returns reached {threshold}"
+                            );
+                        }
+                    }
+                }
+                (st.updates, st.env_steps, st.env_steps >= cfg.total_env_steps)
+            };
+            batch.clear();
+            shared.live().last = metrics;
+            if updates % cfg.learner.publish_every as u64 == 0 || done {
+                let version = shared.weights_version.load(Ordering::Acquire) + 1;
+                let w = Arc::new(pb::Weights::new(version, learner.policy.to_bytes()?));
+                shared.state().weights_version = version;
+                shared.weights_version.store(version, Ordering::Release);
+                let _ = weights.send(w);
+            }
+            let dt = reporter.last_time.elapsed().as_secs_f64();
+            if dt >= 1.0 || done {
+                let sps = (env_steps - reporter.last_steps) as f64 / dt.max(1e-9);
+                reporter.last_time = Instant::now();
+                reporter.last_steps = env_steps;
+                let (mean_ret, episodes) = {
+                    let st = shared.state();
+                    (st.mean_recent_return(), st.episodes)
+                };
+                let lag_mean = {
+                    let mut live = shared.live();
+                    live.sps = sps;
+                    let m = if live.lag_count == 0 { 0.0 } else { live.lag_sum / live.lag_count as f64 };
+                    (live.lag_sum, live.lag_count) = (0.0, 0);
+                    m
+                };
+                let _ = writeln!(
+                    reporter.csv,
+                    "{seconds:.3},{env_steps},{updates},{sps:.1},{mean_ret},{episodes},{},{},{},{},{},{lag_mean:.3},{}",
+                    metrics.policy_loss,
+                    metrics.baseline_loss,
+                    metrics.entropy,
+                    metrics.grad_norm,
+                    metrics.learning_rate,
+                    queue.len()
+                );
+                tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
+            }
+            if last_ckpt.elapsed().as_secs_f64() >= cfg.learner.checkpoint_every_seconds {
+                save(&shared, &learner, &run_dir, &config_toml, keep)?;
+                last_ckpt = Instant::now();
+            }
+            if done {
+                shared.finished.store(true, Ordering::Release);
+                return Ok(());
+            }
+        }
+    })();
+    // Final checkpoint whatever happened, then stop the server.
+    let saved = save(&shared, &learner, &run_dir, &config_toml, keep);
+    shared.finished.store(true, Ordering::Release);
+    let _ = stop.send(true);
+    outcome?;
+    saved?;
+    let summary = summarize(&shared);
+    let path = run_dir.join("summary.json");
+    let json = serde_json::to_vec_pretty(&summary).map_err(|e| LearnerError::Config(e.to_string()))?;
+    herd_core::policy::params::write_atomic(&path, &json)?;
+    Ok(summary)
+}
+
+fn save(shared: &Shared, learner: &ImpalaLearner, run_dir: &Path, toml: &str, keep: usize) -> Result<()> {
+    let mut st = shared.state().clone();
+    st.wall_seconds_before = shared.wall_seconds();
+    let dir = checkpoint::write(run_dir, learner, &st, toml, keep)?;
+    tracing::info!(checkpoint = %dir.display(), "checkpoint written");
+    Ok(())
+}
+
+fn summarize(shared: &Shared) -> Summary {
+    let wall = shared.wall_seconds();
+    let st = shared.state().clone();
+    Summary {
+        run_id: st.run_id.clone(),
+        env_id: shared.env_id.clone(),
+        algo: shared.algo.clone(),
+        env_steps: st.env_steps,
+        updates: st.updates,
+        wall_seconds: wall,
+        sps: st.env_steps as f64 / wall.max(1e-9),
+        solved: st.solved_at_env_steps.is_some(),
+        solved_at_env_steps: st.solved_at_env_steps,
+        solved_at_seconds: st.solved_at_seconds,
+        final_mean_return: st
+            .recent_returns
+            .is_empty()
+            .then_some(f64::NAN)
+            .map_or(Some(st.mean_recent_return()), |_| None),
+        episodes: st.episodes,
+        rollouts_accepted: st.rollouts_accepted,
+        rejected: st.rejected.clone(),
+    }
+}
