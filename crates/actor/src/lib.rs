@@ -188,18 +188,27 @@ async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
 
     let (rtx, rrx) = mpsc::channel::<pb::Rollout>(1);
     let stop = Arc::new(AtomicBool::new(false));
+    // Rollouts sent but not yet acknowledged. Without this bound, HTTP/2's flow-control windows
+    // would buffer dozens of rollouts and the actor would run ever further ahead of the
+    // learner's weights (measured: over half the rollouts arrived too stale to train on).
+    let in_flight = Arc::new(tokio::sync::Semaphore::new(MAX_IN_FLIGHT));
     let stepper = {
-        let (stop, join, wrx) = (stop.clone(), join.clone(), wrx.clone());
+        let (stop, join, wrx, in_flight) = (stop.clone(), join.clone(), wrx.clone(), in_flight.clone());
         let threads = opts.env_threads.unwrap_or(join.env_threads).max(1);
+        let rt = tokio::runtime::Handle::current();
         std::thread::Builder::new()
             .name("herd-actor-step".into())
-            .spawn(move || stepping_loop(&join, spec, threads, wrx, rtx, &stop))?
+            .spawn(move || stepping_loop(&join, spec, threads, wrx, Outbox { tx: rtx, in_flight, rt }, &stop))?
     };
     let result = async {
         let mut acks =
             client.stream_rollouts(ReceiverStream::new(rrx)).await.context("stream rollouts")?.into_inner();
         loop {
-            match acks.message().await {
+            let msg = acks.message().await;
+            if let Ok(Some(_)) = &msg {
+                in_flight.add_permits(1);
+            }
+            match msg {
                 Ok(Some(ack)) if ack.run_finished => return Ok(SessionEnd::Finished),
                 Ok(Some(ack)) if !ack.accepted => {
                     tracing::debug!(seq = ack.sequence, reason = %ack.reason, "rollout dropped")
@@ -212,6 +221,7 @@ async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     }
     .await;
     stop.store(true, Ordering::Release);
+    in_flight.close();
     watcher.abort();
     let stepped = tokio::task::spawn_blocking(move || stepper.join()).await?;
     match stepped {
@@ -223,13 +233,34 @@ async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     result
 }
 
-/// Collects rollouts until told to stop or the rollout channel closes.
+/// Unacknowledged rollouts an actor may have in flight.
+const MAX_IN_FLIGHT: usize = 2;
+
+/// Where the stepping thread puts finished rollouts.
+struct Outbox {
+    tx: mpsc::Sender<pb::Rollout>,
+    in_flight: Arc<tokio::sync::Semaphore>,
+    rt: tokio::runtime::Handle,
+}
+
+impl Outbox {
+    /// Waits for a free in-flight slot, then queues the rollout; false once the session ended.
+    fn send(&self, r: pb::Rollout) -> bool {
+        match self.rt.block_on(self.in_flight.acquire()) {
+            Ok(permit) => permit.forget(),
+            Err(_) => return false,
+        }
+        self.tx.blocking_send(r).is_ok()
+    }
+}
+
+/// Collects rollouts until told to stop or the session ends.
 fn stepping_loop(
     join: &pb::JoinResponse,
     spec: PolicySpec,
     threads: u32,
     mut weights: watch::Receiver<Option<Arc<pb::Weights>>>,
-    out: mpsc::Sender<pb::Rollout>,
+    out: Outbox,
     stop: &AtomicBool,
 ) -> Result<()> {
     let (t, b, o) = (join.unroll_length as usize, join.num_envs as usize, spec.obs_dim);
@@ -297,7 +328,7 @@ fn stepping_loop(
             r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
         }
         r.obs.extend_from_slice(venv.obs());
-        if out.blocking_send(to_wire(&r, &join.run_id, o)).is_err() {
+        if !out.send(to_wire(&r, &join.run_id, o)) {
             return Ok(());
         }
         sequence += 1;

@@ -242,6 +242,19 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             .map_err(|e| LearnerError::Transport(format!("TLS: {e}")))?;
     }
 
+    let prom = crate::prometheus::MetricsRegistry::new();
+    if let Some(addr) = &cfg.server.metrics_listen {
+        let l = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|e| LearnerError::Transport(format!("metrics bind {addr}: {e}")))?;
+        tracing::info!(addr = %l.local_addr().map(|a| a.to_string()).unwrap_or_default(), "Prometheus metrics on /metrics");
+        let reg = prom.clone();
+        tokio::spawn(async move {
+            if let Err(e) = crate::prometheus::serve_metrics(l, reg, std::future::pending()).await {
+                tracing::warn!("metrics endpoint stopped: {e}");
+            }
+        });
+    }
     // Set once, by the trainer (budget reached, or an error) or by a signal.
     let (stop_tx, stop_rx) = watch::channel(false);
     let stop_tx = Arc::new(stop_tx);
@@ -263,6 +276,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
                     run_dir,
                     toml,
                     handle,
+                    prom,
                 )
             })
             .map_err(|e| LearnerError::Transport(e.to_string()))?
@@ -322,15 +336,18 @@ async fn shutdown_signal() {
     let _ = tokio::signal::ctrl_c().await;
 }
 
-/// Metrics written once per reporting window.
+/// Metrics written once per reporting window: `metrics.csv`, TensorBoard events and the
+/// Prometheus gauges.
 struct Reporter {
     csv: std::fs::File,
+    tb: crate::tensorboard::EventWriter,
+    prom: crate::prometheus::MetricsRegistry,
     last_time: Instant,
     last_steps: u64,
 }
 
 impl Reporter {
-    fn new(run_dir: &Path) -> Result<Self> {
+    fn new(run_dir: &Path, prom: crate::prometheus::MetricsRegistry) -> Result<Self> {
         let path = run_dir.join("metrics.csv");
         let fresh = !path.exists();
         let mut csv =
@@ -339,7 +356,9 @@ impl Reporter {
             writeln!(csv, "wall_seconds,env_steps,updates,sps,mean_return_last20,episodes,policy_loss,baseline_loss,entropy,grad_norm,learning_rate,policy_lag_mean,queue_depth")
                 .map_err(io_err(&path))?;
         }
-        Ok(Self { csv, last_time: Instant::now(), last_steps: 0 })
+        let tb_dir = run_dir.join("tensorboard");
+        let tb = crate::tensorboard::EventWriter::create(&tb_dir).map_err(io_err(&tb_dir))?;
+        Ok(Self { csv, tb, prom, last_time: Instant::now(), last_steps: 0 })
     }
 }
 
@@ -354,10 +373,11 @@ fn trainer_loop(
     run_dir: PathBuf,
     config_toml: String,
     rt: tokio::runtime::Handle,
+    prom: crate::prometheus::MetricsRegistry,
 ) -> Result<Summary> {
     let threshold = cfg.solve_threshold();
     let keep = cfg.learner.keep_checkpoints as usize;
-    let mut reporter = Reporter::new(&run_dir)?;
+    let mut reporter = Reporter::new(&run_dir, prom)?;
     reporter.last_steps = shared.state().env_steps;
     let mut last_ckpt = Instant::now();
     let batch_n = cfg.impala.batch_rollouts as usize;
@@ -447,6 +467,34 @@ fn trainer_loop(
                     metrics.learning_rate,
                     queue.len()
                 );
+                let step = env_steps as i64;
+                let queue_depth = queue.len() as f64;
+                let scalars = [
+                    ("charts/episodic_return", mean_ret),
+                    ("charts/sps", sps),
+                    ("charts/policy_lag", lag_mean),
+                    ("charts/queue_depth", queue_depth),
+                    ("charts/learning_rate", metrics.learning_rate),
+                    ("losses/policy_loss", metrics.policy_loss),
+                    ("losses/baseline_loss", metrics.baseline_loss),
+                    ("losses/entropy", metrics.entropy),
+                    ("losses/approx_kl", metrics.approx_kl),
+                    ("losses/grad_norm", metrics.grad_norm),
+                ];
+                for (tag, v) in scalars {
+                    if v.is_finite() {
+                        let _ = reporter.tb.scalar(tag, step, v);
+                    }
+                    let name = format!("herd_{}", tag.replace('/', "_"));
+                    reporter.prom.gauge_set(&name, tag, &[], v);
+                }
+                let _ = reporter.tb.flush();
+                reporter.prom.gauge_set("herd_env_steps", "environment steps trained on", &[], env_steps as f64);
+                reporter.prom.gauge_set("herd_updates", "gradient updates applied", &[], updates as f64);
+                reporter.prom.gauge_set("herd_connected_actors", "actors with an open rollout stream", &[], shared.connected.load(Ordering::Acquire) as f64);
+                for (reason, n) in shared.state().rejected.clone() {
+                    reporter.prom.gauge_set("herd_rollouts_rejected", "rollouts rejected or dropped, by reason", &[("reason", &reason)], n as f64);
+                }
                 tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
             }
             if last_ckpt.elapsed().as_secs_f64() >= cfg.learner.checkpoint_every_seconds {
