@@ -196,9 +196,9 @@ async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
         let (stop, join, wrx, in_flight) = (stop.clone(), join.clone(), wrx.clone(), in_flight.clone());
         let threads = opts.env_threads.unwrap_or(join.env_threads).max(1);
         let rt = tokio::runtime::Handle::current();
-        std::thread::Builder::new()
-            .name("herd-actor-step".into())
-            .spawn(move || stepping_loop(&join, spec, threads, wrx, Outbox { tx: rtx, in_flight, rt }, &stop))?
+        std::thread::Builder::new().name("herd-actor-step".into()).spawn(move || {
+            stepping_loop(&join, spec, threads, wrx, Outbox { tx: rtx, in_flight, rt }, &stop)
+        })?
     };
     let result = async {
         let mut acks =

@@ -149,6 +149,9 @@ pub struct ImpalaConfig {
     pub lambda: f64,
     /// Rollouts concatenated into one learner batch.
     pub batch_rollouts: u32,
+    /// Standardise the policy-gradient advantages over each batch (as CleanRL's PPO does; not
+    /// in the IMPALA paper). It keeps the policy step's scale independent of the return scale.
+    pub normalize_advantages: bool,
 }
 
 impl Default for ImpalaConfig {
@@ -169,6 +172,7 @@ impl Default for ImpalaConfig {
             clip_c_threshold: 1.0,
             lambda: 1.0,
             batch_rollouts: 1,
+            normalize_advantages: false,
         }
     }
 }

@@ -199,6 +199,13 @@ impl ImpalaLearner {
         vtrace(&input, &params, &mut self.vtrace_out)?;
 
         let vs = Tensor::from_slice(&self.vtrace_out.vs, n, &dev)?;
+        if self.cfg.normalize_advantages && n > 1 {
+            let a = &mut self.vtrace_out.pg_advantages;
+            let mean = a.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+            let var = a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let scale = 1.0 / (var.sqrt() + 1e-8);
+            a.iter_mut().for_each(|x| *x = ((*x as f64 - mean) * scale) as f32);
+        }
         let adv = Tensor::from_slice(&self.vtrace_out.pg_advantages, n, &dev)?;
         let policy_loss = (logp * adv)?.mean_all()?.neg()?;
         let baseline_loss = ((vs - &values)?.sqr()?.mean_all()? * 0.5)?;

@@ -489,11 +489,26 @@ fn trainer_loop(
                     reporter.prom.gauge_set(&name, tag, &[], v);
                 }
                 let _ = reporter.tb.flush();
-                reporter.prom.gauge_set("herd_env_steps", "environment steps trained on", &[], env_steps as f64);
+                reporter.prom.gauge_set(
+                    "herd_env_steps",
+                    "environment steps trained on",
+                    &[],
+                    env_steps as f64,
+                );
                 reporter.prom.gauge_set("herd_updates", "gradient updates applied", &[], updates as f64);
-                reporter.prom.gauge_set("herd_connected_actors", "actors with an open rollout stream", &[], shared.connected.load(Ordering::Acquire) as f64);
+                reporter.prom.gauge_set(
+                    "herd_connected_actors",
+                    "actors with an open rollout stream",
+                    &[],
+                    shared.connected.load(Ordering::Acquire) as f64,
+                );
                 for (reason, n) in shared.state().rejected.clone() {
-                    reporter.prom.gauge_set("herd_rollouts_rejected", "rollouts rejected or dropped, by reason", &[("reason", &reason)], n as f64);
+                    reporter.prom.gauge_set(
+                        "herd_rollouts_rejected",
+                        "rollouts rejected or dropped, by reason",
+                        &[("reason", &reason)],
+                        n as f64,
+                    );
                 }
                 tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
             }

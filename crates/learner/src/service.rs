@@ -137,7 +137,8 @@ impl pb::learner_server::Learner for LearnerService {
                 // Waits while the queue is full: backpressure on the actor. A closed queue means
                 // the trainer is done.
                 if finished || svc.queue.send(rollout).await.is_err() {
-                    let _ = tx.send(Ok(pb::RolloutAck { run_finished: true, ..ack(false, "finished") })).await;
+                    let _ =
+                        tx.send(Ok(pb::RolloutAck { run_finished: true, ..ack(false, "finished") })).await;
                     break;
                 }
                 svc.shared.state().rollouts_accepted += 1;
