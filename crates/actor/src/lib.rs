@@ -319,10 +319,11 @@ fn stepping_loop(
             r.terminated.extend_from_slice(venv.terminated());
             r.truncated.extend_from_slice(venv.truncated());
             for i in 0..b {
-                if venv.truncated()[i] && !venv.terminated()[i] {
-                    if let Some(f) = venv.final_obs(i) {
-                        r.truncated_final_obs.extend_from_slice(f);
-                    }
+                if venv.truncated()[i]
+                    && !venv.terminated()[i]
+                    && let Some(f) = venv.final_obs(i)
+                {
+                    r.truncated_final_obs.extend_from_slice(f);
                 }
             }
             r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));

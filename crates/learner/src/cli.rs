@@ -194,20 +194,20 @@ pub fn train_main(args: TrainArgs) -> Result<Summary> {
         if client.is_none() {
             client = rt.block_on(pb::learner_client::LearnerClient::connect(url.clone())).ok();
         }
-        if let Some(c) = client.as_mut() {
-            if let Ok(s) = rt.block_on(c.status(pb::StatusRequest {})) {
-                let s = s.into_inner();
-                let msg = format!(
-                    "{:>8.0} SPS  return {:>7.1}  lag {:.1}  actors {}",
-                    s.sps, s.mean_return_last20, s.policy_lag_mean, s.connected_actors
-                );
-                match &bar {
-                    Some(b) => {
-                        b.set_position(s.env_steps.min(cfg.total_env_steps));
-                        b.set_message(msg);
-                    }
-                    None => tracing::info!(env_steps = s.env_steps, "{msg}"),
+        if let Some(c) = client.as_mut()
+            && let Ok(s) = rt.block_on(c.status(pb::StatusRequest {}))
+        {
+            let s = s.into_inner();
+            let msg = format!(
+                "{:>8.0} SPS  return {:>7.1}  lag {:.1}  actors {}",
+                s.sps, s.mean_return_last20, s.policy_lag_mean, s.connected_actors
+            );
+            match &bar {
+                Some(b) => {
+                    b.set_position(s.env_steps.min(cfg.total_env_steps));
+                    b.set_message(msg);
                 }
+                None => tracing::info!(env_steps = s.env_steps, "{msg}"),
             }
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -331,10 +331,10 @@ pub fn status_main(args: StatusArgs) -> Result<()> {
         let mut client = pb::learner_client::LearnerClient::with_interceptor(
             channel,
             move |mut req: tonic::Request<()>| {
-                if let Some(t) = &token {
-                    if let Ok(v) = format!("Bearer {t}").parse() {
-                        req.metadata_mut().insert("authorization", v);
-                    }
+                if let Some(t) = &token
+                    && let Ok(v) = format!("Bearer {t}").parse()
+                {
+                    req.metadata_mut().insert("authorization", v);
                 }
                 Ok(req)
             },

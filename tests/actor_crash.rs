@@ -1,0 +1,50 @@
+//! `kill -9` of an actor mid-run: the learner keeps training on the other one, and a restarted
+//! actor joins and contributes.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+use common::*;
+use std::time::Duration;
+
+#[test]
+fn killed_actor_is_replaced_and_training_goes_on() {
+    let dir = temp_dir("crash");
+    let cfg = config(&dir, "total_env_steps = 100000000\n");
+    let run = dir.join("run");
+    let (learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
+    let rt = rt();
+    let mut c = client(&rt, &url);
+    let mut a = start_actor(&url, &[]);
+    let _b = start_actor(&url, &[]);
+    wait_for(Duration::from_secs(60), "two actors training", || {
+        let s = status(&rt, &mut c);
+        s.connected_actors == 2 && s.env_steps > 20_000
+    });
+    a.0.kill().unwrap(); // SIGKILL
+    a.0.wait().unwrap();
+    wait_for(Duration::from_secs(30), "the learner to see one actor", || {
+        status(&rt, &mut c).connected_actors == 1
+    });
+    let before = status(&rt, &mut c).env_steps;
+    wait_for(Duration::from_secs(30), "training to continue with one actor", || {
+        status(&rt, &mut c).env_steps > before + 20_000
+    });
+    let _a2 = start_actor(&url, &[]);
+    wait_for(Duration::from_secs(30), "the restarted actor to join", || {
+        status(&rt, &mut c).connected_actors == 2
+    });
+    let s = status(&rt, &mut c);
+    let accepted = s.rollouts_accepted;
+    wait_for(Duration::from_secs(30), "both actors to contribute", || {
+        status(&rt, &mut c).rollouts_accepted > accepted + 20
+    });
+    assert!(status(&rt, &mut c).rejected.iter().all(|r| r.reason == "stale" || r.reason == "stream_error"));
+    // SIGTERM: final checkpoint, clean exit.
+    learner.sigterm();
+    let mut learner = learner;
+    let st = learner.wait_exit(Duration::from_secs(30)).expect("learner exits on SIGTERM");
+    assert!(st.success(), "{st}");
+    assert!(!herd_learner::checkpoint::list(&run).unwrap().is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}

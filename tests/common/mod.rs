@@ -1,0 +1,174 @@
+//! Helpers for the integration tests: real `herd-learner` and `herd-actor` processes on
+//! 127.0.0.1, readiness by retrying connections (never a bare sleep), and cleanup.
+
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use herd_core::wire::pb;
+
+/// The learner binary cargo built for these tests.
+pub fn learner_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_herd-learner"))
+}
+
+/// The actor command: the `herd-actor` binary, which `cargo test --workspace` builds into the
+/// same directory; with `-p herd-learner` alone it is not built, and `herd actor` (the same
+/// `run_actor` code) stands in.
+pub fn actor_command() -> Command {
+    let p = learner_bin().with_file_name("herd-actor");
+    if p.exists() {
+        Command::new(p)
+    } else {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_herd"));
+        c.arg("actor");
+        c
+    }
+}
+
+/// A fresh temporary directory.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("herd-it-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A port that was free a moment ago (for a learner that must come back on the same address).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A child process killed (SIGKILL) when dropped.
+pub struct Proc(pub Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Proc {
+    pub fn sigterm(&self) {
+        // SAFETY: kill(2) on our child's pid.
+        unsafe {
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+        }
+    }
+
+    /// Waits for exit, up to `timeout`.
+    pub fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            if let Some(s) = self.0.try_wait().unwrap() {
+                return Some(s);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+}
+
+/// Starts a learner; returns it and its URL once it prints its address.
+pub fn start_learner(
+    config: &Path,
+    run_dir: &Path,
+    listen: &str,
+    extra: &[&str],
+    envs: &[(&str, &str)],
+) -> (Proc, String) {
+    let mut cmd = Command::new(learner_bin());
+    cmd.arg("--config").arg(config).arg("--listen").arg(listen).arg("--run-dir").arg(run_dir);
+    cmd.args(extra);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let log = std::fs::File::create(run_dir.with_extension(format!("learner-{}.log", free_port()))).unwrap();
+    let mut child = cmd.stdout(Stdio::piped()).stderr(log).spawn().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let addr = line
+        .trim()
+        .strip_prefix("herd-learner listening on ")
+        .unwrap_or_else(|| panic!("learner did not start: {line:?}"));
+    (Proc(child), format!("http://{addr}"))
+}
+
+/// Starts an actor against `url`.
+pub fn start_actor(url: &str, envs: &[(&str, &str)]) -> Proc {
+    let mut cmd = actor_command();
+    cmd.arg("--learner").arg(url);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    Proc(cmd.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
+}
+
+/// A single-threaded runtime for gRPC calls from a test.
+pub fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+/// A client, retrying the connection until the learner accepts (readiness), up to 30 s.
+pub fn client(
+    rt: &tokio::runtime::Runtime,
+    url: &str,
+) -> pb::learner_client::LearnerClient<tonic::transport::Channel> {
+    let end = Instant::now() + Duration::from_secs(30);
+    loop {
+        match rt.block_on(pb::learner_client::LearnerClient::connect(url.to_string())) {
+            Ok(c) => return c.max_decoding_message_size(256 << 20).max_encoding_message_size(256 << 20),
+            Err(e) if Instant::now() < end => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => panic!("cannot connect to {url}: {e}"),
+        }
+    }
+}
+
+/// The learner's status.
+pub fn status(
+    rt: &tokio::runtime::Runtime,
+    c: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
+) -> pb::StatusResponse {
+    rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner()
+}
+
+/// Polls `cond` every 50 ms until it holds, failing after `timeout` with `what`.
+pub fn wait_for(timeout: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let end = Instant::now() + timeout;
+    while !cond() {
+        assert!(Instant::now() < end, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Writes a config file for tests: the CartPole preset with overrides appended as TOML.
+pub fn config(dir: &Path, extra: &str) -> PathBuf {
+    let base =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/cartpole-impala.toml"))
+            .unwrap();
+    let mut doc: toml::Table = toml::from_str(&base).unwrap();
+    let over: toml::Table = toml::from_str(extra).unwrap();
+    merge(&mut doc, over);
+    let p = dir.join("config.input.toml");
+    std::fs::write(&p, toml::to_string(&doc).unwrap()).unwrap();
+    p
+}
+
+fn merge(a: &mut toml::Table, b: toml::Table) {
+    for (k, v) in b {
+        match (a.get_mut(&k), v) {
+            (Some(toml::Value::Table(x)), toml::Value::Table(y)) => merge(x, y),
+            (_, v) => {
+                a.insert(k, v);
+            }
+        }
+    }
+}

@@ -1,0 +1,36 @@
+//! The learner binary and two actor binaries, separate processes over real gRPC on
+//! 127.0.0.1, train CartPole-v1 to `solved` (mean of the last 20 episodes ≥ 475) within the
+//! preset's step budget.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+use common::*;
+use std::time::Duration;
+
+#[test]
+fn learner_and_two_actors_solve_cartpole() {
+    let dir = temp_dir("train");
+    // The preset, seed 3, budget 500 k steps.
+    let cfg = config(&dir, "seed = 3\ntotal_env_steps = 500000\n");
+    let run = dir.join("run");
+    let (mut learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
+    let _a = start_actor(&url, &[]);
+    let _b = start_actor(&url, &[]);
+    let status = learner.wait_exit(Duration::from_secs(240)).expect("the learner finishes its budget");
+    assert!(status.success(), "learner exit status {status}");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+    assert!(summary["env_steps"].as_u64().unwrap() >= 500_000);
+    assert_eq!(summary["solved"], true, "not solved within 500k steps: {summary}");
+    assert!(summary["solved_at_env_steps"].as_u64().unwrap() <= 500_000);
+    // The run directory has what the README promises.
+    for f in ["config.toml", "metrics.csv", "summary.json"] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    assert!(!herd_learner::checkpoint::list(&run).unwrap().is_empty());
+    let tb = std::fs::read_dir(run.join("tensorboard")).unwrap().next().unwrap().unwrap().path();
+    let scalars = herd_learner::tensorboard::read_scalars(&tb).unwrap();
+    assert!(scalars.iter().any(|(tag, _, _)| tag == "charts/episodic_return"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
