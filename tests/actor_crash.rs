@@ -40,6 +40,15 @@ fn killed_actor_is_replaced_and_training_goes_on() {
         status(&rt, &mut c).rollouts_accepted > accepted + 20
     });
     assert!(status(&rt, &mut c).rejected.iter().all(|r| r.reason == "stale" || r.reason == "stream_error"));
+    // `herd status --json` reads the same figures.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
+        .args(["status", &url, "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["env_id"], "CartPole-v1");
+    assert!(v["env_steps"].as_u64().unwrap() > 0 && v["connected_actors"].as_u64().unwrap() == 2);
     // SIGTERM: final checkpoint, clean exit.
     learner.sigterm();
     let mut learner = learner;

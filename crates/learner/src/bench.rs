@@ -117,7 +117,8 @@ pub fn run_suite(suite: &str, opts: &BenchOptions) -> Result<Vec<Measurement>> {
         "envs" => bench_envs(opts, &mut emit)?,
         "advantage" => bench_advantage(opts, &mut emit)?,
         "policy" => bench_policy(opts, &mut emit)?,
-        other => anyhow::bail!("unknown benchmark suite {other:?}; suites: envs, advantage, policy"),
+        "e2e" => bench_e2e(&mut emit)?,
+        other => anyhow::bail!("unknown benchmark suite {other:?}; suites: envs, advantage, policy, e2e"),
     }
     Ok(out)
 }
@@ -327,6 +328,73 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             max: hi * 1e6,
             unit: "us/call",
             repeats: opts.repeats,
+        });
+    }
+    Ok(())
+}
+
+/// End to end: `herd train` on the default CartPole preset (learner and actors as separate
+/// processes over gRPC on loopback) for seeds 1–5; medians of the training SPS, the learner's
+/// seconds and env steps to solve, and the wall seconds of the whole command.
+fn bench_e2e(emit: &mut impl FnMut(Measurement)) -> Result<()> {
+    let exe = std::env::current_exe()?;
+    let config = std::path::Path::new("configs/cartpole-impala.toml");
+    anyhow::ensure!(
+        config.exists(),
+        "run `herd bench e2e` from the repository root (needs {})",
+        config.display()
+    );
+    let (mut sps, mut solve_s, mut solve_steps, mut wall) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut solved = 0;
+    let seeds = 1..=5u64;
+    for seed in seeds.clone() {
+        let dir = std::env::temp_dir().join(format!("herd-bench-e2e-{}-{seed}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let t = Instant::now();
+        let out = std::process::Command::new(&exe)
+            .args(["train", "configs/cartpole-impala.toml", "--quiet", "--set"])
+            .arg(format!("seed={seed}"))
+            .arg("--run-dir")
+            .arg(&dir)
+            .stderr(std::process::Stdio::null())
+            .output()?;
+        wall.push(t.elapsed().as_secs_f64());
+        let summary: crate::run::Summary =
+            serde_json::from_slice(&std::fs::read(dir.join("summary.json")).with_context(|| {
+                format!("seed {seed}: no summary ({})", String::from_utf8_lossy(&out.stdout))
+            })?)?;
+        sps.push(summary.sps);
+        if let (Some(s), Some(n)) = (summary.solved_at_seconds, summary.solved_at_env_steps) {
+            solved += 1;
+            solve_s.push(s);
+            solve_steps.push(n as f64);
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let stats = |mut v: Vec<f64>| -> (f64, f64, f64) {
+        if v.is_empty() {
+            return (f64::NAN, f64::NAN, f64::NAN);
+        }
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 2], v[0], v[v.len() - 1])
+    };
+    let params = json!({"config": "configs/cartpole-impala.toml", "seeds": "1-5", "solved": solved});
+    for (name, unit, v) in [
+        ("train sps (learner, end to end)", "steps/s", sps),
+        ("seconds to solve (learner clock)", "s", solve_s),
+        ("env steps to solve", "steps", solve_steps),
+        ("herd train wall seconds (whole command)", "s", wall),
+    ] {
+        let (median, min, max) = stats(v);
+        emit(Measurement {
+            suite: "e2e",
+            name: name.into(),
+            params: params.clone(),
+            value: median,
+            min,
+            max,
+            unit,
+            repeats: 5,
         });
     }
     Ok(())

@@ -28,10 +28,10 @@ enum Command {
     Eval(EvalArgs),
     /// Print a running learner's status.
     Status(StatusArgs),
-    /// Run a micro-benchmark suite: envs, advantage, policy (or all).
+    /// Run a benchmark suite: envs, advantage, policy, e2e (or all).
     Bench {
         /// Which suite.
-        #[arg(value_parser = ["envs", "advantage", "policy", "all"])]
+        #[arg(value_parser = ["envs", "advantage", "policy", "e2e", "all"])]
         suite: String,
         /// Print one JSON object per measurement instead of a table.
         #[arg(long)]
@@ -84,7 +84,7 @@ fn main() -> Result<()> {
         Command::Bench { suite, json, repeat_seconds, repeats } => {
             let opts = BenchOptions { repeat_seconds, repeats, json };
             let suites: &[&str] =
-                if suite == "all" { &["envs", "advantage", "policy"] } else { &[suite.as_str()] };
+                if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };
             for s in suites {
                 run_suite(s, &opts)?;
             }

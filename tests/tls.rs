@@ -1,0 +1,66 @@
+//! TLS (rustls): a learner serving with a certificate, an actor that trusts it through
+//! `--tls-ca` and an `https://` URL, training over the encrypted channel, and a plaintext
+//! client refused.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+use common::*;
+use std::time::Duration;
+
+use herd_core::wire::pb;
+
+#[test]
+fn actor_trains_over_tls() {
+    let dir = temp_dir("tls");
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&cert, ck.cert.pem()).unwrap();
+    std::fs::write(&key, ck.signing_key.serialize_pem()).unwrap();
+    let cfg = config(
+        &dir,
+        &format!(
+            "total_env_steps = 100000000\n[server]\ntls_cert = {:?}\ntls_key = {:?}\n",
+            cert.display().to_string(),
+            key.display().to_string()
+        ),
+    );
+    let run = dir.join("run");
+    let port = free_port();
+    let (_learner, _) = start_learner(&cfg, &run, &format!("127.0.0.1:{port}"), &[], &[]);
+    let url = format!("https://localhost:{port}");
+    let mut actor_cmd = actor_command();
+    actor_cmd.arg("--learner").arg(&url).arg("--tls-ca").arg(&cert);
+    let _actor = Proc(
+        actor_cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap(),
+    );
+
+    let rt = rt();
+    let tls = tonic::transport::ClientTlsConfig::new()
+        .ca_certificate(tonic::transport::Certificate::from_pem(std::fs::read(&cert).unwrap()))
+        .domain_name("localhost");
+    let mut c = {
+        let ep = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().tls_config(tls).unwrap();
+        let mut ch = None;
+        wait_for(Duration::from_secs(30), "the TLS learner to accept", || {
+            ch = rt.block_on(ep.connect()).ok();
+            ch.is_some()
+        });
+        pb::learner_client::LearnerClient::new(ch.unwrap())
+    };
+    wait_for(Duration::from_secs(60), "training over TLS", || {
+        let s = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
+        s.connected_actors == 1 && s.env_steps > 20_000
+    });
+    // Plaintext HTTP/2 to a TLS port fails.
+    let plain = rt.block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))?
+            .connect_timeout(Duration::from_secs(2))
+            .connect()
+            .await?;
+        let mut c = pb::learner_client::LearnerClient::new(ch);
+        Ok::<_, Box<dyn std::error::Error>>(c.status(pb::StatusRequest {}).await?)
+    });
+    assert!(plain.is_err(), "a plaintext call to the TLS port must fail");
+    let _ = std::fs::remove_dir_all(&dir);
+}
