@@ -40,6 +40,16 @@ fn killed_actor_is_replaced_and_training_goes_on() {
         status(&rt, &mut c).rollouts_accepted > accepted + 20
     });
     assert!(status(&rt, &mut c).rejected.iter().all(|r| r.reason == "stale" || r.reason == "stream_error"));
+    // The standard gRPC health service reports SERVING.
+    let health = rt.block_on(async {
+        let ch = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+        tonic_health::pb::health_client::HealthClient::new(ch)
+            .check(tonic_health::pb::HealthCheckRequest { service: "herd.v1.Learner".into() })
+            .await
+            .unwrap()
+            .into_inner()
+    });
+    assert_eq!(health.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
     // `herd status --json` reads the same figures.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
         .args(["status", &url, "--json"])

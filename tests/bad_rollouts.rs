@@ -48,6 +48,7 @@ fn good(run_id: &str, version: u64) -> pb::Rollout {
         obs: vec![0.01; (t + 1) * b * o],
         actions: Actions::Discrete(vec![1; t * b]),
         behaviour_log_probs: vec![-0.69; t * b],
+        behaviour_logits: vec![0.0; t * b * 2],
         rewards: vec![1.0; t * b],
         terminated: vec![false; t * b],
         truncated: vec![false; t * b],
@@ -138,6 +139,13 @@ fn bad_rollouts_are_rejected_counted_and_training_continues() {
     let e = send(&rt, &mut c, r).unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("action_out_of_range"), "{}", e.message());
+
+    // Logits of the wrong width.
+    let mut r = good(&run_id, 1);
+    r.behaviour_logits = Some(pb::Tensor::from_f32(&[32, 16, 3], &vec![0.0; 32 * 16 * 3]));
+    let e = send(&rt, &mut c, r).unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("behaviour_logits"), "{}", e.message());
 
     // Wrong run id.
     let e = send(&rt, &mut c, good("some-other-run", 1)).unwrap_err();

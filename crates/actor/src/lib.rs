@@ -295,6 +295,7 @@ fn stepping_loop(
                 RolloutActions::Discrete(Vec::with_capacity(t * b))
             },
             behaviour_log_probs: Vec::with_capacity(t * b),
+            behaviour_logits: Vec::with_capacity(if continuous { 0 } else { t * b * spec.head_dim() }),
             rewards: Vec::with_capacity(t * b),
             terminated: Vec::with_capacity(t * b),
             truncated: Vec::with_capacity(t * b),
@@ -305,6 +306,9 @@ fn stepping_loop(
             r.obs.extend_from_slice(venv.obs());
             policy.act(venv.obs(), &mut rng, false, &mut act)?;
             r.behaviour_log_probs.extend_from_slice(&act.log_probs);
+            if !continuous {
+                r.behaviour_logits.extend_from_slice(&act.head);
+            }
             match &mut r.actions {
                 RolloutActions::Discrete(a) => {
                     a.extend_from_slice(&act.discrete);

@@ -17,6 +17,8 @@ pub struct Rollout {
     pub actions: Actions,
     /// `[t × b]` log μ(a|x).
     pub behaviour_log_probs: Vec<f32>,
+    /// `[t × b × n]` the behaviour policy's logits (discrete policies; empty otherwise).
+    pub behaviour_logits: Vec<f32>,
     /// `[t × b]`.
     pub rewards: Vec<f32>,
     /// `[t × b]`.
@@ -63,7 +65,10 @@ pub fn to_wire(r: &Rollout, run_id: &str, obs_dim: usize) -> pb::Rollout {
         observations: Some(pb::Tensor::from_f32(&[t + 1, b, obs_dim], &r.obs)),
         actions: Some(actions),
         behaviour_log_probs: Some(pb::Tensor::from_f32(&[t, b], &r.behaviour_log_probs)),
-        behaviour_logits: None,
+        behaviour_logits: (!r.behaviour_logits.is_empty()).then(|| {
+            let n = r.behaviour_logits.len() / (t * b).max(1);
+            pb::Tensor::from_f32(&[t, b, n], &r.behaviour_logits)
+        }),
         rewards: Some(pb::Tensor::from_f32(&[t, b], &r.rewards)),
         terminated: Some(pb::Tensor::from_bool(&[t, b], &r.terminated)),
         truncated: Some(pb::Tensor::from_bool(&[t, b], &r.truncated)),

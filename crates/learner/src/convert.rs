@@ -105,6 +105,11 @@ impl RolloutShape {
             .f32_into("behaviour_log_probs", &[t, b], &mut logp)
             .map_err(malformed)?;
         finite("behaviour_log_probs", &logp)?;
+        let mut logits = Vec::new();
+        if let (Some(l), Space::Discrete { n }) = (&r.behaviour_logits, &self.action_space) {
+            l.f32_into("behaviour_logits", &[t, b, *n], &mut logits).map_err(malformed)?;
+            finite("behaviour_logits", &logits)?;
+        }
         let mut rewards = Vec::new();
         need(&r.rewards, "rewards")?.f32_into("rewards", &[t, b], &mut rewards).map_err(malformed)?;
         finite("rewards", &rewards)?;
@@ -151,6 +156,7 @@ impl RolloutShape {
             obs,
             actions,
             behaviour_log_probs: logp,
+            behaviour_logits: logits,
             rewards,
             terminated,
             truncated,

@@ -557,11 +557,7 @@ fn summarize(shared: &Shared) -> Summary {
         solved: st.solved_at_env_steps.is_some(),
         solved_at_env_steps: st.solved_at_env_steps,
         solved_at_seconds: st.solved_at_seconds,
-        final_mean_return: st
-            .recent_returns
-            .is_empty()
-            .then_some(f64::NAN)
-            .map_or(Some(st.mean_recent_return()), |_| None),
+        final_mean_return: (!st.recent_returns.is_empty()).then(|| st.mean_recent_return()),
         episodes: st.episodes,
         rollouts_accepted: st.rollouts_accepted,
         rejected: st.rejected.clone(),
