@@ -38,6 +38,36 @@ pub struct ActorOptions {
     pub max_attempts: Option<u32>,
 }
 
+/// The actor's command-line arguments (`herd-actor` and `herd actor`).
+#[derive(Debug, clap::Args)]
+pub struct ActorArgs {
+    /// The learner's URL, e.g. http://10.0.0.5:50051 (https:// with --tls-ca).
+    #[arg(long, env = "HERD_LEARNER")]
+    pub learner: String,
+    /// Environment variable holding the bearer token (if the learner requires one).
+    #[arg(long, default_value = "HERD_TOKEN")]
+    pub token_env: String,
+    /// PEM CA certificate for a TLS learner.
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// Environment threads (default: what the learner suggests).
+    #[arg(long)]
+    pub env_threads: Option<u32>,
+}
+
+impl ActorArgs {
+    /// The options these arguments describe (the token read from its variable).
+    pub fn options(self) -> ActorOptions {
+        ActorOptions {
+            learner: self.learner,
+            token: std::env::var(&self.token_env).ok(),
+            tls_ca: self.tls_ca,
+            env_threads: self.env_threads,
+            max_attempts: None,
+        }
+    }
+}
+
 /// Why a session with the learner ended.
 enum SessionEnd {
     /// The run reached its budget: exit.
@@ -98,7 +128,8 @@ async fn actor_main(opts: ActorOptions) -> Result<()> {
     }
 }
 
-async fn shutdown_signal() {
+/// Resolves on SIGTERM or SIGINT (Ctrl-C elsewhere); shared by both roles.
+pub async fn shutdown_signal() {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{SignalKind, signal};

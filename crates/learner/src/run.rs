@@ -286,7 +286,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         let (stop_tx, mut stop_rx) = (stop_tx.clone(), stop_rx.clone());
         async move {
             tokio::select! {
-                _ = shutdown_signal() => {
+                _ = herd_actor::shutdown_signal() => {
                     tracing::info!("signal received: final checkpoint and exit");
                     let _ = stop_tx.send(true);
                 }
@@ -320,20 +320,6 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         .map_err(|_| LearnerError::Transport("the trainer thread panicked".into()))??;
     served.map_err(|e| LearnerError::Transport(e.to_string()))?;
     Ok(summary)
-}
-
-async fn shutdown_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        if let (Ok(mut term), Ok(mut int)) =
-            (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
-        {
-            tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
-            return;
-        }
-    }
-    let _ = tokio::signal::ctrl_c().await;
 }
 
 /// Metrics written once per reporting window: `metrics.csv`, TensorBoard events and the

@@ -2,6 +2,7 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use herd_actor::ActorArgs;
 use herd_learner::bench::{BenchOptions, run_suite};
 use herd_learner::cli::{EvalArgs, LearnerArgs, StatusArgs, TrainArgs};
 
@@ -49,22 +50,6 @@ enum Command {
     Actor(ActorArgs),
 }
 
-#[derive(Debug, clap::Args)]
-struct ActorArgs {
-    /// The learner's URL.
-    #[arg(long, env = "HERD_LEARNER")]
-    learner: String,
-    /// Environment variable holding the bearer token.
-    #[arg(long, default_value = "HERD_TOKEN")]
-    token_env: String,
-    /// PEM CA certificate for a TLS learner.
-    #[arg(long)]
-    tls_ca: Option<std::path::PathBuf>,
-    /// Environment threads (default: the learner's suggestion).
-    #[arg(long)]
-    env_threads: Option<u32>,
-}
-
 fn main() -> Result<()> {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
@@ -90,13 +75,7 @@ fn main() -> Result<()> {
             }
         }
         Command::Learner(a) => herd_learner::cli::learner_main(a)?,
-        Command::Actor(a) => herd_actor::run_actor(herd_actor::ActorOptions {
-            learner: a.learner,
-            token: std::env::var(&a.token_env).ok(),
-            tls_ca: a.tls_ca,
-            env_threads: a.env_threads,
-            max_attempts: None,
-        })?,
+        Command::Actor(a) => herd_actor::run_actor(a.options())?,
     }
     Ok(())
 }
