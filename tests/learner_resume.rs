@@ -33,6 +33,21 @@ fn killed_learner_resumes_from_its_checkpoint() {
     let saved_updates = saved["updates"].as_u64().unwrap();
     assert!(saved_steps > 0);
 
+    // Without --resume, a learner refuses to start a new run over these checkpoints.
+    let out = std::process::Command::new(learner_bin())
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--listen", "127.0.0.1:0", "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--resume"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
     let (_learner2, url2) = start_learner(&cfg, &run, &listen, &["--resume"], &[]);
     assert_eq!(url, url2);
     let mut c = client(&rt, &url);

@@ -257,8 +257,8 @@ async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     let stepped = tokio::task::spawn_blocking(move || stepper.join()).await?;
     match stepped {
         Ok(Ok(())) => {}
-        Ok(Err(e)) if result.is_err() => tracing::debug!("stepping stopped: {e:#}"),
-        Ok(Err(e)) => return Err(e),
+        // A failure of the stepping thread is the real cause of whatever ended the stream.
+        Ok(Err(e)) => return Err(e.context("stepping environments")),
         Err(_) => bail!("the stepping thread panicked"),
     }
     result

@@ -165,6 +165,12 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             }
         }
     }
+    if !opts.resume && !checkpoint::list(&run_dir)?.is_empty() {
+        return Err(LearnerError::Config(format!(
+            "{} already holds checkpoints of another run: pass --resume to continue it, or choose another --run-dir",
+            run_dir.display()
+        )));
+    }
     if state.run_id.is_empty() {
         state.run_id = new_run_id(cfg.seed);
     }
@@ -361,6 +367,16 @@ fn trainer_loop(
     rt: tokio::runtime::Handle,
     prom: crate::prometheus::MetricsRegistry,
 ) -> Result<Summary> {
+    // However this thread ends (an error, even a panic), the server is told to stop, so the
+    // learner process never outlives its trainer.
+    struct StopOnDrop(Arc<watch::Sender<bool>>, Arc<Shared>);
+    impl Drop for StopOnDrop {
+        fn drop(&mut self) {
+            self.1.finished.store(true, Ordering::Release);
+            let _ = self.0.send(true);
+        }
+    }
+    let _guard = StopOnDrop(stop.clone(), shared.clone());
     let threshold = cfg.solve_threshold();
     let keep = cfg.learner.keep_checkpoints as usize;
     let mut reporter = Reporter::new(&run_dir, prom)?;
@@ -398,7 +414,20 @@ fn trainer_loop(
                 continue;
             }
             let progress = shared.state().env_steps as f64 / cfg.total_env_steps as f64;
-            let metrics = learner.learn(&batch, progress)?;
+            let metrics = match learner.learn(&batch, progress) {
+                Ok(m) => m,
+                Err(LearnerError::Core(herd_core::HerdError::InvalidParameter {
+                    name: "gradients", ..
+                })) => {
+                    // Finite but extreme inputs (a reward near f32::MAX) overflowed the
+                    // gradients: the update was skipped; drop the batch, count it, go on.
+                    tracing::warn!("non-finite gradients: batch of {} rollouts dropped", batch.len());
+                    shared.state().reject("non_finite_gradients");
+                    batch.clear();
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             let seconds = shared.wall_seconds();
             let (updates, env_steps, done) = {
                 let mut st = shared.state();
@@ -508,6 +537,8 @@ fn trainer_loop(
             }
         }
     })();
+    // No more rollouts are accepted once training stopped; senders see a closed queue.
+    queue.close();
     // Final checkpoint whatever happened, then stop the server.
     let saved = save(&shared, &learner, &run_dir, &config_toml, keep);
     shared.finished.store(true, Ordering::Release);
