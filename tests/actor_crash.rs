@@ -10,7 +10,11 @@ use std::time::Duration;
 #[test]
 fn killed_actor_is_replaced_and_training_goes_on() {
     let dir = temp_dir("crash");
-    let cfg = config(&dir, "total_env_steps = 100000000\n");
+    let metrics_port = free_port();
+    let cfg = config(
+        &dir,
+        &format!("total_env_steps = 100000000\n[server]\nmetrics_listen = \"127.0.0.1:{metrics_port}\"\n"),
+    );
     let run = dir.join("run");
     let (learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
     let rt = rt();
@@ -50,6 +54,26 @@ fn killed_actor_is_replaced_and_training_goes_on() {
             .into_inner()
     });
     assert_eq!(health.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    // Prometheus /metrics serves the learner's gauges.
+    let fetch = || {
+        use std::io::{Read, Write};
+        let mut tcp = std::net::TcpStream::connect(("127.0.0.1", metrics_port)).unwrap();
+        tcp.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+        let mut body = String::new();
+        tcp.read_to_string(&mut body).unwrap();
+        body
+    };
+    // The gauges are refreshed once per second of training.
+    wait_for(Duration::from_secs(10), "the first metrics report", || {
+        fetch().contains("herd_connected_actors 2")
+    });
+    let body = fetch();
+    assert!(
+        body.starts_with("HTTP/1.1 200")
+            && body.contains("herd_env_steps ")
+            && body.contains("herd_connected_actors 2"),
+        "{body}"
+    );
     // `herd status --json` reads the same figures.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
         .args(["status", &url, "--json"])
