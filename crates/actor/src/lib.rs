@@ -305,7 +305,27 @@ fn stepping_loop(
     let continuous = spec.action_space.is_continuous();
     let a_dim = spec.action_space.flat_dim();
     let mut act = ActBatch::default();
-    let mut sequence = 0u64;
+    // One set of buffers, cleared for each unroll (no allocation per rollout once warm).
+    let mut r = Rollout {
+        actor_id: join.actor_id,
+        sequence: 0,
+        policy_version: 0,
+        t,
+        b,
+        obs: Vec::with_capacity((t + 1) * b * o),
+        actions: if continuous {
+            RolloutActions::Continuous(Vec::with_capacity(t * b * a_dim))
+        } else {
+            RolloutActions::Discrete(Vec::with_capacity(t * b))
+        },
+        behaviour_log_probs: Vec::with_capacity(t * b),
+        behaviour_logits: Vec::with_capacity(if continuous { 0 } else { t * b * spec.head_dim() }),
+        rewards: Vec::with_capacity(t * b),
+        terminated: Vec::with_capacity(t * b),
+        truncated: Vec::with_capacity(t * b),
+        truncated_final_obs: Vec::new(),
+        episodes: Vec::new(),
+    };
     while !stop.load(Ordering::Acquire) {
         // Swap in the newest weights between unrolls; never wait for them.
         let newest = weights.borrow_and_update().clone();
@@ -313,26 +333,19 @@ fn stepping_loop(
             policy.load_weights(&w.safetensors, &format!("weights v{}", w.version))?;
             version = w.version;
         }
-        let mut r = Rollout {
-            actor_id: join.actor_id,
-            sequence,
-            policy_version: version,
-            t,
-            b,
-            obs: Vec::with_capacity((t + 1) * b * o),
-            actions: if continuous {
-                RolloutActions::Continuous(Vec::with_capacity(t * b * a_dim))
-            } else {
-                RolloutActions::Discrete(Vec::with_capacity(t * b))
-            },
-            behaviour_log_probs: Vec::with_capacity(t * b),
-            behaviour_logits: Vec::with_capacity(if continuous { 0 } else { t * b * spec.head_dim() }),
-            rewards: Vec::with_capacity(t * b),
-            terminated: Vec::with_capacity(t * b),
-            truncated: Vec::with_capacity(t * b),
-            truncated_final_obs: Vec::new(),
-            episodes: Vec::new(),
-        };
+        r.policy_version = version;
+        r.obs.clear();
+        match &mut r.actions {
+            RolloutActions::Discrete(a) => a.clear(),
+            RolloutActions::Continuous(a) => a.clear(),
+        }
+        r.behaviour_log_probs.clear();
+        r.behaviour_logits.clear();
+        r.rewards.clear();
+        r.terminated.clear();
+        r.truncated.clear();
+        r.truncated_final_obs.clear();
+        r.episodes.clear();
         for _ in 0..t {
             r.obs.extend_from_slice(venv.obs());
             policy.act(venv.obs(), &mut rng, false, &mut act)?;
@@ -367,7 +380,7 @@ fn stepping_loop(
         if !out.send(to_wire(&r, &join.run_id, o)) {
             return Ok(());
         }
-        sequence += 1;
+        r.sequence += 1;
     }
     Ok(())
 }

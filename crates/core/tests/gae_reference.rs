@@ -108,15 +108,6 @@ fn compare(
     }
 }
 
-fn report(failures: &[String], checked: usize) {
-    assert!(
-        failures.is_empty(),
-        "{} mismatches over {checked} cases:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
-}
-
 #[test]
 fn advantages_and_returns_match_sb3() {
     let cases = cases();
@@ -126,7 +117,7 @@ fn advantages_and_returns_match_sb3() {
         compare(&mut failures, &c.name, "advantages", &out.advantages, &c.advantages, common::close);
         compare(&mut failures, &c.name, "returns", &out.returns, &c.returns, common::close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -148,7 +139,7 @@ fn ignored_terminal_values_and_dirty_buffers_do_not_leak() {
         compare(&mut failures, &c.name, "advantages", &out.advantages, &c.advantages, common::close);
         compare(&mut failures, &c.name, "returns", &out.returns, &c.returns, common::close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -175,5 +166,5 @@ fn f32_matches_the_float64_reference_loosely() {
         compare(&mut failures, &c.name, "advantages (f32)", &widen(&out.advantages), &c.advantages, close);
         compare(&mut failures, &c.name, "returns (f32)", &widen(&out.returns), &c.returns, close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }

@@ -121,15 +121,6 @@ fn check_case(c: &Case, dtype: DType, close: impl Fn(f64, f64) -> bool, failures
     }
 }
 
-fn report(failures: &[String], checked: usize) {
-    assert!(
-        failures.is_empty(),
-        "{} mismatches over {checked} cases:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
-}
-
 #[test]
 fn every_field_matches_cleanrl_in_f64() {
     let cases = cases();
@@ -137,7 +128,7 @@ fn every_field_matches_cleanrl_in_f64() {
     for c in &cases {
         check_case(c, DType::F64, common::close, &mut failures);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -148,7 +139,7 @@ fn f32_matches_the_float64_reference_loosely() {
     for c in &cases {
         check_case(c, DType::F32, close, &mut failures);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 /// The loss as a plain function of (new_logprob, values, entropy), for finite differences.
@@ -203,7 +194,7 @@ fn gradients_match_finite_differences() {
             }
         }
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
     assert!(checked > 0, "no gradient element was checked");
     assert!(skipped * 100 <= checked, "{skipped} elements on kinks out of {checked}: the check is too weak");
 }

@@ -112,15 +112,6 @@ fn compare(
     }
 }
 
-fn report(failures: &[String], checked: usize) {
-    assert!(
-        failures.is_empty(),
-        "{} mismatches over {checked} cases:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
-}
-
 #[test]
 fn vs_and_rlax_pg_advantages_match_rlax() {
     let cases = cases();
@@ -131,7 +122,7 @@ fn vs_and_rlax_pg_advantages_match_rlax() {
         compare(&mut failures, &c.name, "vs", &out.vs, &c.vs, common::close);
         compare(&mut failures, &c.name, "pg_advantages", &out.pg_advantages, &c.pg_rlax, common::close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -151,7 +142,7 @@ fn vs_and_paper_pg_advantages_match_the_paper_convention() {
             common::close,
         );
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -167,7 +158,7 @@ fn reused_buffers_give_the_same_results() {
         compare(&mut failures, &c.name, "vs", &out.vs, &c.vs, common::close);
         compare(&mut failures, &c.name, "pg_advantages", &out.pg_advantages, &c.pg_rlax, common::close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }
 
 #[test]
@@ -199,5 +190,5 @@ fn f32_matches_the_float64_reference_loosely() {
         compare(&mut failures, &c.name, "vs (f32)", &widen(&out.vs), &c.vs, close);
         compare(&mut failures, &c.name, "pg_advantages (f32)", &widen(&out.pg_advantages), &c.pg_rlax, close);
     }
-    report(&failures, cases.len());
+    common::report(&failures, cases.len());
 }

@@ -3,7 +3,7 @@
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -377,9 +377,4 @@ pub fn status_main(args: StatusArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// Used by tests: whether a path looks like a run directory.
-pub fn is_run_dir(p: &Path) -> bool {
-    p.join("config.toml").exists()
 }

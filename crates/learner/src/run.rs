@@ -198,7 +198,6 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         policy: (&spec).into(),
         max_policy_lag: cfg.learner.max_policy_lag,
         env_threads: cfg.actors.env_threads,
-        algo: "impala".into(),
     };
     let shape = RolloutShape {
         run_id: run_id.clone(),

@@ -24,7 +24,6 @@ pub struct JoinTemplate {
     pub policy: pb::PolicyArchitecture,
     pub max_policy_lag: u64,
     pub env_threads: u32,
-    pub algo: String,
 }
 
 /// The service; cheap to clone.

@@ -78,7 +78,6 @@ pub struct LiveStats {
     pub lag_sum: f64,
     pub lag_count: u64,
     pub lag_max: u64,
-    pub finished: bool,
     pub last: crate::impala::LearnMetrics,
 }
 

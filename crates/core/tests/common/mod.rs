@@ -82,3 +82,13 @@ pub fn cases(doc: &serde_json::Value) -> &Vec<serde_json::Value> {
         .or_else(|| doc.as_array())
         .unwrap_or_else(|| panic!("reference file has no `cases` array"))
 }
+
+/// Fails with every mismatch listed, or passes when there are none.
+pub fn report(failures: &[String], checked: usize) {
+    assert!(
+        failures.is_empty(),
+        "{} mismatches over {checked} cases:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+}
