@@ -132,3 +132,15 @@ fn sac_is_deterministic_and_resumes_exactly() {
         1_200,
     );
 }
+
+/// Pink exploration noise: the generator's state travels in the actor snapshot, so a resumed
+/// actor continues the same noise. The kill falls after the (pink-driven) warm-up.
+#[test]
+fn sac_with_pink_noise_is_deterministic_and_resumes_exactly() {
+    check(
+        "sac-pink",
+        "mountaincarcontinuous-sac",
+        "total_env_steps = 2400\n[sac]\naction_noise = \"pink\"\n[replay]\nlearning_starts = 800\nbatch_size = 64",
+        1_600,
+    );
+}

@@ -38,7 +38,18 @@ fn train(name: &str, preset: &str, extra: &str) -> serde_json::Value {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let _ = std::fs::remove_dir_all(&dir);
+    check_counts(&summary);
     summary
+}
+
+/// Every accepted rollout was trained on, dropped with a counted reason, or was still queued
+/// when the budget ran out (the queue holds at most a few).
+fn check_counts(s: &serde_json::Value) {
+    let accepted = s["rollouts_accepted"].as_u64().unwrap();
+    let trained = s["rollouts_trained"].as_u64().unwrap();
+    let dropped: u64 = s["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert!(trained > 0 && trained + dropped <= accepted, "{s}");
+    assert!(accepted - trained - dropped <= 8, "rollouts unaccounted for: {s}");
 }
 
 #[test]

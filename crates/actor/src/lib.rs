@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
 use herd_core::env::GymEnv;
+use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
 use herd_core::policy::{ActBatch, Behaviour, random_actions};
 use herd_core::rollout::{Actions as RolloutActions, Rollout, to_wire};
 use herd_core::vec_env::{Actions, VecEnv, VecEnvSnapshot};
@@ -326,6 +327,9 @@ struct ActorSnapshot {
     rng: HerdRng,
     random_steps_left: u64,
     next_sequence: u64,
+    /// The pink-noise generator's state (pink exploration only).
+    #[serde(default)]
+    noise: Option<PinkNoise>,
 }
 
 /// Collects rollouts until told to stop or the session ends.
@@ -345,6 +349,9 @@ fn stepping_loop(
     let mut rng = HerdRng::seed_from_u64(join.seed ^ 0x9e37_79b9_7f4a_7c15);
     let mut random_steps_left = join.random_steps;
     let mut sequence = 0u64;
+    // Pink exploration: one 1/f stream per environment and action dimension.
+    let mut pink = (join.action_noise() == pb::ActionNoise::Pink && space.is_continuous())
+        .then(|| PinkNoise::new(b * space.flat_dim(), DEFAULT_OCTAVES, &mut rng));
     if !join.resume_state.is_empty() {
         let snap: ActorSnapshot =
             serde_json::from_slice(&join.resume_state).context("the learner's resume state")?;
@@ -352,6 +359,9 @@ fn stepping_loop(
         rng = snap.rng;
         random_steps_left = snap.random_steps_left;
         sequence = snap.next_sequence;
+        if snap.noise.is_some() {
+            pink = snap.noise;
+        }
         tracing::info!(sequence, "restored the deterministic actor state");
     }
     let first = weights.borrow_and_update().clone().ok_or_else(|| anyhow!("no weights"))?;
@@ -438,11 +448,15 @@ fn stepping_loop(
         r.episodes.clear();
         for _ in 0..t {
             r.obs.extend_from_slice(venv.obs());
+            let noise = match &mut pink {
+                Some(p) => Some(p.next(&mut rng)),
+                None => None,
+            };
             if random_steps_left > 0 {
-                random_actions(&space, b, &mut rng, &mut act)?;
+                random_actions(&space, b, &mut rng, noise, &mut act)?;
                 random_steps_left -= 1;
             } else {
-                policy.act(venv.obs(), epsilon, &mut rng, false, &mut act)?;
+                policy.act(venv.obs(), epsilon, &mut rng, false, noise, &mut act)?;
             }
             r.behaviour_log_probs.extend_from_slice(&act.log_probs);
             if matches!(policy, Behaviour::ActorCritic(_)) && !continuous {
@@ -484,6 +498,7 @@ fn stepping_loop(
                 rng: rng.clone(),
                 random_steps_left,
                 next_sequence: sequence,
+                noise: pink.clone(),
             };
             serde_json::to_vec(&snap)?
         } else {

@@ -5,11 +5,13 @@
 //!   [`nstep`], and the PPO loss in [`ppo_loss`].
 //! - Candle policies ([`policy`]), their safetensors format, the optimiser ([`optim`]),
 //!   learning-rate schedules and running normalisers.
+//! - Exploration noise for continuous actions ([`noise`]: white or pink).
 
 pub mod env;
 pub mod error;
 mod fork_join;
 pub mod gae;
+pub mod noise;
 pub mod normalizer;
 pub mod nstep;
 pub mod offpolicy;

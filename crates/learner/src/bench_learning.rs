@@ -478,6 +478,7 @@ mod tests {
             final_mean_return: final_return,
             episodes: 10,
             rollouts_accepted: 1,
+            rollouts_trained: 1,
             rejected: Default::default(),
         }
     }

@@ -291,7 +291,7 @@ pub fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) ->
     let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
     let limit = herd_core::make(env_id, 0)?.max_episode_steps().unwrap_or(10_000) as usize + 1;
     for _ in 0..limit {
-        policy.act(venv.obs(), 0.0, &mut rng, true, &mut act)?;
+        policy.act(venv.obs(), 0.0, &mut rng, true, None, &mut act)?;
         if continuous {
             venv.step(Actions::Continuous(&act.continuous))?;
         } else {
@@ -346,7 +346,7 @@ pub fn status_main(args: StatusArgs) -> Result<()> {
             "run_id": s.run_id, "env_id": s.env_id, "algo": s.algo, "env_steps": s.env_steps, "sps": s.sps,
             "updates": s.updates, "policy_version": s.policy_version, "connected_actors": s.connected_actors,
             "policy_lag_mean": s.policy_lag_mean, "policy_lag_max": s.policy_lag_max,
-            "rollouts_accepted": s.rollouts_accepted, "rejected": rejected,
+            "rollouts_accepted": s.rollouts_accepted, "rollouts_trained": s.rollouts_trained, "rejected": rejected,
             "mean_return_last20": if s.mean_return_last20.is_finite() { serde_json::json!(s.mean_return_last20) } else { serde_json::Value::Null },
             "episodes": s.episodes, "queue_depth": s.queue_depth, "wall_seconds": s.wall_seconds, "finished": s.finished,
         });
@@ -369,8 +369,9 @@ pub fn status_main(args: StatusArgs) -> Result<()> {
             s.connected_actors, s.policy_lag_mean, s.policy_lag_max, s.queue_depth
         );
         println!(
-            "  rollouts accepted {}   rejected {:?}",
+            "  rollouts accepted {}   trained on {}   rejected {:?}",
             s.rollouts_accepted,
+            s.rollouts_trained,
             s.rejected.iter().map(|r| (&r.reason, r.count)).collect::<Vec<_>>()
         );
     }

@@ -414,6 +414,9 @@ pub struct SacConfig {
     pub n_step: u32,
     /// Gradient-norm clip (none: no clipping, as SAC's paper).
     pub max_grad_norm: Option<f64>,
+    /// The actors' exploration noise: "white" (independent per step, SAC's paper) or "pink"
+    /// (1/f, correlated over time; Eberhard et al. 2023), which also drives the random warm-up.
+    pub action_noise: herd_core::noise::ActionNoise,
 }
 
 impl Default for SacConfig {
@@ -431,6 +434,7 @@ impl Default for SacConfig {
             policy_update_every: 2,
             n_step: 1,
             max_grad_norm: None,
+            action_noise: herd_core::noise::ActionNoise::White,
         }
     }
 }

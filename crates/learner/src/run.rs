@@ -78,6 +78,7 @@ impl Shared {
             policy_lag_mean: if live.lag_count == 0 { 0.0 } else { live.lag_sum / live.lag_count as f64 },
             policy_lag_max: live.lag_max,
             rollouts_accepted: st.rollouts_accepted,
+            rollouts_trained: st.rollouts_trained,
             rejected: st
                 .rejected
                 .iter()
@@ -117,6 +118,8 @@ pub struct Summary {
     pub final_mean_return: Option<f64>,
     pub episodes: u64,
     pub rollouts_accepted: u64,
+    #[serde(default)]
+    pub rollouts_trained: u64,
     pub rejected: std::collections::BTreeMap<String, u64>,
 }
 
@@ -223,6 +226,10 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             _ => 0,
         },
         actors: cfg.actors.count,
+        action_noise: match cfg.algo {
+            crate::config::Algo::Sac => cfg.sac().action_noise,
+            _ => herd_core::noise::ActionNoise::White,
+        },
     };
     let shape = RolloutShape {
         run_id: run_id.clone(),
@@ -474,6 +481,7 @@ fn trainer_loop(
                     let seconds = shared.wall_seconds();
                     let mut st = shared.state();
                     st.env_steps += steps;
+                    st.rollouts_trained += 1;
                     let now = st.env_steps;
                     for (ret, _) in episodes {
                         if st.record_episode(ret, threshold, now, seconds) {
@@ -633,6 +641,22 @@ fn report(
         &[],
         shared.connected.load(Ordering::Acquire) as f64,
     );
+    let (accepted, trained) = {
+        let st = shared.state();
+        (st.rollouts_accepted, st.rollouts_trained)
+    };
+    reporter.prom.gauge_set(
+        "herd_rollouts_accepted",
+        "rollouts accepted into the training queue",
+        &[],
+        accepted as f64,
+    );
+    reporter.prom.gauge_set(
+        "herd_rollouts_trained",
+        "rollouts the algorithm trained on",
+        &[],
+        trained as f64,
+    );
     for (reason, n) in shared.state().rejected.clone() {
         reporter.prom.gauge_set(
             "herd_rollouts_rejected",
@@ -684,6 +708,7 @@ fn summarize(shared: &Shared) -> Summary {
         final_mean_return: (!st.recent_returns.is_empty()).then(|| st.mean_recent_return()),
         episodes: st.episodes,
         rollouts_accepted: st.rollouts_accepted,
+        rollouts_trained: st.rollouts_trained,
         rejected: st.rejected.clone(),
     }
 }

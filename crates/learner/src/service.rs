@@ -32,6 +32,8 @@ pub struct JoinTemplate {
     pub learning_starts: u64,
     /// Actors the run expects (the warm-up is split among them).
     pub actors: u32,
+    /// Exploration noise of a continuous policy (sac).
+    pub action_noise: herd_core::noise::ActionNoise,
 }
 
 /// Ape-X's per-actor exploration (Horgan et al. 2018, §4.1): ε_i = ε^(1 + α·i/(N−1)) for
@@ -100,6 +102,10 @@ impl pb::learner_server::Learner for LearnerService {
             random_steps,
             resume_state,
             resume_sequence: 0,
+            action_noise: match t.action_noise {
+                herd_core::noise::ActionNoise::White => pb::ActionNoise::White,
+                herd_core::noise::ActionNoise::Pink => pb::ActionNoise::Pink,
+            } as i32,
         }))
     }
 

@@ -32,6 +32,10 @@ pub struct RunState {
     pub wall_seconds_before: f64,
     /// Rollouts accepted into the training queue.
     pub rollouts_accepted: u64,
+    /// Rollouts the algorithm trained on: the accepted ones less those it dropped when their
+    /// turn came (e.g. `stale` for sync PPO, counted in `rejected`).
+    #[serde(default)]
+    pub rollouts_trained: u64,
     /// Rejected or dropped rollouts by reason.
     pub rejected: BTreeMap<String, u64>,
 }

@@ -36,7 +36,7 @@ pub fn random_rollout(venv: &mut VecEnv, t: usize, rng: &mut HerdRng, seq: u64) 
     };
     for _ in 0..t {
         r.obs.extend_from_slice(venv.obs());
-        random_actions(&space, b, rng, &mut act).unwrap();
+        random_actions(&space, b, rng, None, &mut act).unwrap();
         r.behaviour_log_probs.extend_from_slice(&act.log_probs);
         match &mut r.actions {
             RolloutActions::Discrete(a) => {

@@ -75,18 +75,23 @@ impl Behaviour {
     /// `epsilon` is the ε of an ε-greedy Q-network (ignored by the others). Fills
     /// `out.discrete` or `out.continuous`, `out.log_probs` (log μ(a|x) of the chosen actions,
     /// for ε-greedy log(ε/n + (1 − ε)·[a greedy])) and, for discrete policies, `out.head`
-    /// (logits or Q-values).
+    /// (logits or Q-values). `noise`, when given, is the row-major `[B × A]` ε of a squashed
+    /// Gaussian (pink noise); the other policies ignore it.
     pub fn act<R: Rng + ?Sized>(
         &self,
         obs: &[f32],
         epsilon: f64,
         rng: &mut R,
         deterministic: bool,
+        noise: Option<&[f64]>,
         out: &mut ActBatch,
     ) -> Result<()> {
         match self {
             Self::ActorCritic(p) => p.act(obs, rng, deterministic, out),
-            Self::SquashedGaussian(a) => a.act(obs, rng, deterministic, out),
+            Self::SquashedGaussian(a) => match noise {
+                Some(eps) if !deterministic => a.act_with_noise(obs, eps, out),
+                _ => a.act(obs, rng, deterministic, out),
+            },
             Self::QNetwork(q) => {
                 let d = q.spec().obs_dim;
                 if obs.is_empty() || !obs.len().is_multiple_of(d) {
@@ -119,11 +124,14 @@ impl Behaviour {
 }
 
 /// Uniformly random actions for `b` environments of `space` (a replay warm-up), with their
-/// log-probabilities (−log n, or −Σ log(high − low) for a box).
+/// log-probabilities (−log n, or −Σ log(high − low) for a box). For a box, `noise` (row-major
+/// `[b × A]` N(0, 1) values, e.g. pink noise) replaces the independent draws: each action is
+/// low + (high − low)·Φ(ε), still uniform at every step but correlated over time.
 pub fn random_actions<R: Rng + ?Sized>(
     space: &Space,
     b: usize,
     rng: &mut R,
+    noise: Option<&[f64]>,
     out: &mut ActBatch,
 ) -> Result<()> {
     out.log_probs.clear();
@@ -148,9 +156,23 @@ pub fn random_actions<R: Rng + ?Sized>(
             }
             let lp = -low.iter().zip(high).map(|(l, h)| ((h - l) as f64).ln()).sum::<f64>() as f32;
             out.continuous.clear();
-            for _ in 0..b {
-                for (l, h) in low.iter().zip(high) {
-                    out.continuous.push(rng.random_range(*l..=*h));
+            if let Some(eps) = noise
+                && eps.len() != b * low.len()
+            {
+                return Err(HerdError::shape(
+                    "random_actions",
+                    format!("{} noise values for {b} actions of {}", eps.len(), low.len()),
+                ));
+            }
+            for i in 0..b {
+                for (j, (l, h)) in low.iter().zip(high).enumerate() {
+                    out.continuous.push(match noise {
+                        Some(eps) => {
+                            let u = crate::noise::normal_cdf(eps[i * low.len() + j]) as f32;
+                            (l + (h - l) * u).clamp(*l, *h)
+                        }
+                        None => rng.random_range(*l..=*h),
+                    });
                 }
                 out.log_probs.push(lp);
             }
@@ -184,7 +206,7 @@ mod tests {
         let obs: Vec<f32> = (0..3 * 64).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut rng = crate::HerdRng::seed_from_u64(3);
         let mut out = ActBatch::default();
-        beh.act(&obs, 0.2, &mut rng, false, &mut out).unwrap();
+        beh.act(&obs, 0.2, &mut rng, false, None, &mut out).unwrap();
         assert_eq!(out.discrete.len(), 64);
         for (row, (&a, &lp)) in out.head.chunks_exact(4).zip(out.discrete.iter().zip(&out.log_probs)) {
             let greedy = row.iter().enumerate().fold(0, |b, (i, &x)| if x > row[b] { i } else { b });
@@ -192,7 +214,7 @@ mod tests {
             assert!((lp - (p as f32).ln()).abs() < 1e-6);
         }
         // ε = 0: always greedy, log-prob 0.
-        beh.act(&obs, 0.0, &mut rng, false, &mut out).unwrap();
+        beh.act(&obs, 0.0, &mut rng, false, None, &mut out).unwrap();
         assert!(out.log_probs.iter().all(|&l| l == 0.0));
     }
 
@@ -201,8 +223,35 @@ mod tests {
         let space = Space::Box { low: vec![-2.0], high: vec![2.0], shape: vec![1] };
         let mut rng = crate::HerdRng::seed_from_u64(1);
         let mut out = ActBatch::default();
-        random_actions(&space, 1000, &mut rng, &mut out).unwrap();
+        random_actions(&space, 1000, &mut rng, None, &mut out).unwrap();
         assert!(out.continuous.iter().all(|a| (-2.0..=2.0).contains(a)));
         assert!((out.log_probs[0] - -(4.0f32).ln()).abs() < 1e-6);
+        // Driven by noise: ε = 0 is the middle of the box, ±large its edges.
+        random_actions(&space, 3, &mut rng, Some(&[0.0, -40.0, 40.0]), &mut out).unwrap();
+        assert_eq!(out.continuous, vec![0.0, -2.0, 2.0]);
+        assert!(random_actions(&space, 3, &mut rng, Some(&[0.0]), &mut out).is_err());
+    }
+
+    #[test]
+    fn a_squashed_gaussian_uses_the_noise_it_is_given() {
+        use crate::policy::sac::{SquashedGaussianActor, SquashedGaussianSpec};
+        let spec = SquashedGaussianSpec {
+            hidden: vec![8],
+            ..SquashedGaussianSpec::new(3, vec![-2.0, 0.0], vec![2.0, 1.0])
+        };
+        let beh = Behaviour::SquashedGaussian(SquashedGaussianActor::new(spec, 5).unwrap());
+        let obs: Vec<f32> = (0..3 * 4).map(|i| (i as f32 * 0.61).cos()).collect();
+        let mut rng = crate::HerdRng::seed_from_u64(2);
+        let (mut zero, mut mean) = (ActBatch::default(), ActBatch::default());
+        beh.act(&obs, 0.0, &mut rng, false, Some(&[0.0; 8]), &mut zero).unwrap();
+        beh.act(&obs, 0.0, &mut rng, true, None, &mut mean).unwrap();
+        // ε = 0 is the deterministic (mean) action.
+        assert_eq!(zero.continuous, mean.continuous);
+        let mut big = ActBatch::default();
+        beh.act(&obs, 0.0, &mut rng, false, Some(&[30.0, -30.0].repeat(4)), &mut big).unwrap();
+        for a in big.continuous.chunks_exact(2) {
+            assert!((a[0] - 2.0).abs() < 1e-3 && a[1].abs() < 1e-3, "{a:?}");
+        }
+        assert!(beh.act(&obs, 0.0, &mut rng, false, Some(&[0.0; 3]), &mut big).is_err());
     }
 }

@@ -1,5 +1,6 @@
 //! Candle policies: the actor-critic MLP ([`ActorCritic`]) for IMPALA and PPO, the Q-network
-//! ([`QNetwork`]) for the DQN family, their distributions, initialisation and file format.
+//! ([`QNetwork`]) for the DQN family, SAC's squashed Gaussian ([`sac`]) and twin critic
+//! ([`twin_q`]), their distributions, initialisation and file format.
 
 pub mod actor_critic;
 pub mod behaviour;
@@ -10,13 +11,15 @@ pub mod mlp;
 pub mod params;
 pub mod qnet;
 pub mod sac;
+pub mod twin_q;
 
 pub use actor_critic::{ActBatch, ActorCritic, PolicyOutput, PolicySpec};
 pub use behaviour::{Behaviour, random_actions};
 pub use mlp::{Activation, Mlp, MlpInit};
 pub use params::{FileHeader, ParamStore};
 pub use qnet::{QNetSpec, QNetwork};
-pub use sac::{SquashedGaussianActor, SquashedGaussianOutput, SquashedGaussianSpec, TwinQ, TwinQSpec};
+pub use sac::{SquashedGaussianActor, SquashedGaussianOutput, SquashedGaussianSpec};
+pub use twin_q::{TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, TwinQ, TwinQSpec};
 
 use candle_core::{DType, Storage, Tensor};
 
