@@ -1,7 +1,8 @@
 //! PPO, DQN and SAC through real learner and actor processes over gRPC on 127.0.0.1, each
 //! with its preset and a fixed seed: CartPole-v1 solved by ppo and by dqn within the preset's
-//! step budget, and Pendulum-v1 with sac improved far past a random policy (about −1200)
-//! within 8 000 steps (a full 5-seed solve is `herd bench learning`, not a test).
+//! step budget, Pendulum-v1 with sac improved far past a random policy (about −1200) within
+//! 8 000 steps (a full 5-seed solve is `herd bench learning`, not a test), and
+//! MountainCarContinuous-v0 solved (90) by sac with pink exploration noise within 30 000 steps.
 //!
 //! The runs use deterministic mode (one actor in lockstep with the learner), so each outcome
 //! is the same on every run whatever the machine's load; with free-running actors the result
@@ -74,4 +75,13 @@ fn sac_improves_pendulum_far_past_random() {
     assert_eq!(s["algo"], "sac");
     let ret = s["final_mean_return"].as_f64().unwrap();
     assert!(ret > -500.0, "mean of the last 20 returns after 8 000 steps: {ret} (random: about −1200)");
+}
+
+#[test]
+fn sac_with_pink_noise_solves_mountaincar_continuous() {
+    // White noise never finds the goal here (final return ≈ 0, see BENCHMARKS.md); pink does.
+    let s = train("sac-mcc", "mountaincarcontinuous-sac", "seed = 1\ntotal_env_steps = 30000\n");
+    assert_eq!(s["algo"], "sac");
+    assert_eq!(s["solved"], true, "not solved: {s}");
+    assert!(s["solved_at_env_steps"].as_u64().unwrap() <= 30_000, "{s}");
 }
