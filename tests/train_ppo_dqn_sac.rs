@@ -85,3 +85,24 @@ fn sac_with_pink_noise_solves_mountaincar_continuous() {
     assert_eq!(s["solved"], true, "not solved: {s}");
     assert!(s["solved_at_env_steps"].as_u64().unwrap() <= 30_000, "{s}");
 }
+
+/// Sync PPO with two free-running actors: each brings its share of the batch and then waits
+/// for the update (on-policy waiting), so almost nothing arrives too late to train on.
+#[test]
+fn sync_ppo_actors_wait_for_the_update_instead_of_going_stale() {
+    let dir = temp_dir("ppo-wait");
+    let cfg = config_from(&dir, "cartpole-ppo", "total_env_steps = 40000\n[actors]\ncount = 2\n");
+    let run = dir.join("run");
+    let (mut learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
+    let _actors: Vec<Proc> = (0..2).map(|_| start_actor(&url, &[])).collect();
+    let status = learner.wait_exit(Duration::from_secs(300)).expect("the learner finishes its budget");
+    assert!(status.success(), "learner exit status {status}");
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
+    check_counts(&s);
+    let accepted = s["rollouts_accepted"].as_u64().unwrap();
+    let stale = s["rejected"].get("stale").and_then(|v| v.as_u64()).unwrap_or(0);
+    // Without the wait, 542 of 664 were stale (measured on CartPole, 60 k steps, 2 actors).
+    assert!(stale * 10 <= accepted, "{stale} of {accepted} rollouts stale: {s}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

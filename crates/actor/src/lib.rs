@@ -401,17 +401,30 @@ fn stepping_loop(
         actor_state: Vec::new(),
     };
     let mut first_unroll = true;
+    // Rollouts sent with the current weights version (on-policy waiting).
+    let mut sent_this_version = 0u32;
     while !stop.load(Ordering::Acquire) {
-        if join.synchronous && !first_unroll {
-            // Deterministic mode: the next unroll uses the weights that trained on the last.
+        let on_policy_wait = join.rollouts_per_version > 0 && sent_this_version >= join.rollouts_per_version;
+        if (join.synchronous && !first_unroll) || on_policy_wait {
+            // Deterministic mode: the next unroll uses the weights that trained on the last
+            // (waiting as long as it takes). Sync PPO: this actor brought its share of the
+            // batch; wait for the update, but not past `version_wait_ms`.
             let have = version;
+            let deadline = (!join.synchronous)
+                .then(|| Instant::now() + Duration::from_millis(join.version_wait_ms.into()));
             loop {
                 if stop.load(Ordering::Acquire) {
                     return Ok(());
                 }
+                if deadline.is_some_and(|d| Instant::now() >= d) {
+                    break;
+                }
+                let slice = Duration::from_millis(200);
+                let slice =
+                    deadline.map_or(slice, |d| d.saturating_duration_since(Instant::now()).min(slice));
                 let waited = out.rt.block_on(async {
                     tokio::time::timeout(
-                        Duration::from_millis(200),
+                        slice,
                         weights.wait_for(|w| w.as_ref().is_some_and(|w| w.version > have)),
                     )
                     .await
@@ -430,6 +443,7 @@ fn stepping_loop(
             policy.load_weights(&w.safetensors, &format!("weights v{}", w.version))?;
             version = w.version;
             floor = w.exploration_floor;
+            sent_this_version = 0;
         }
         let epsilon = join.epsilon.max(floor);
         r.policy_version = version;
@@ -507,6 +521,7 @@ fn stepping_loop(
         if !out.send(to_wire(&r, &join.run_id, o)) {
             return Ok(());
         }
+        sent_this_version += 1;
     }
     Ok(())
 }

@@ -123,6 +123,10 @@ pub struct Summary {
     pub rejected: std::collections::BTreeMap<String, u64>,
 }
 
+/// The longest an on-policy actor waits for new weights before collecting anyway (a lost
+/// actor must not stall the others: without its share the batch fills with their extra ones).
+const VERSION_WAIT_MS: u32 = 1000;
+
 /// The policy architecture a config asks for on its environment.
 pub fn policy_spec(cfg: &TrainConfig) -> Result<PolicySpec> {
     let env = herd_core::make(&cfg.env_id, 0)?;
@@ -230,6 +234,16 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             crate::config::Algo::Sac => cfg.sac().action_noise,
             _ => herd_core::noise::ActionNoise::White,
         },
+        // Sync PPO trains on `batch_rollouts` rollouts of the current version: each of the
+        // expected actors brings its share, then waits for the update instead of collecting
+        // rollouts that would arrive stale.
+        rollouts_per_version: match (cfg.algo, cfg.ppo().mode) {
+            (crate::config::Algo::Ppo, crate::config::PpoMode::Sync) if !cfg.learner.deterministic => {
+                cfg.ppo().batch_rollouts.div_ceil(cfg.actors.count.max(1))
+            }
+            _ => 0,
+        },
+        version_wait_ms: VERSION_WAIT_MS,
     };
     let shape = RolloutShape {
         run_id: run_id.clone(),

@@ -34,6 +34,10 @@ pub struct JoinTemplate {
     pub actors: u32,
     /// Exploration noise of a continuous policy (sac).
     pub action_noise: herd_core::noise::ActionNoise,
+    /// On-policy waiting (sync PPO): rollouts per weights version before the actor waits for
+    /// the next (0: never), and the longest wait.
+    pub rollouts_per_version: u32,
+    pub version_wait_ms: u32,
 }
 
 /// Ape-X's per-actor exploration (Horgan et al. 2018, §4.1): ε_i = ε^(1 + α·i/(N−1)) for
@@ -106,6 +110,8 @@ impl pb::learner_server::Learner for LearnerService {
                 herd_core::noise::ActionNoise::White => pb::ActionNoise::White,
                 herd_core::noise::ActionNoise::Pink => pb::ActionNoise::Pink,
             } as i32,
+            rollouts_per_version: t.rollouts_per_version,
+            version_wait_ms: t.version_wait_ms,
         }))
     }
 
