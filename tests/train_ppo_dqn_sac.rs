@@ -14,13 +14,21 @@ mod common;
 use common::*;
 use std::time::Duration;
 
+/// A preset in deterministic mode (one actor in lockstep), then `herd eval` of its policy.
 fn train(name: &str, preset: &str, extra: &str) -> serde_json::Value {
-    let dir = temp_dir(name);
-    let cfg = config_from(
-        &dir,
+    run_preset(
+        name,
         preset,
         &format!("{extra}\n[actors]\ncount = 1\n[learner]\ndeterministic = true\n"),
-    );
+        true,
+    )
+}
+
+/// Runs a preset with `extra` merged into it, with as many actors as it asks for, and
+/// returns its `summary.json` (after checking its rollout counts).
+fn run_preset(name: &str, preset: &str, extra: &str, eval: bool) -> serde_json::Value {
+    let dir = temp_dir(name);
+    let cfg = config_from(&dir, preset, extra);
     let run = dir.join("run");
     let (mut learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
     let count: u32 = toml::from_str::<toml::Table>(&std::fs::read_to_string(&cfg).unwrap()).unwrap()["actors"]
@@ -32,12 +40,14 @@ fn train(name: &str, preset: &str, extra: &str) -> serde_json::Value {
     assert!(status.success(), "learner exit status {status}");
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
-    // `herd eval` runs the saved policy, whatever its kind.
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
-        .args(["eval", run.to_str().unwrap(), "--episodes", "3"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    if eval {
+        // `herd eval` runs the saved policy, whatever its kind.
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
+            .args(["eval", run.to_str().unwrap(), "--episodes", "3"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
     let _ = std::fs::remove_dir_all(&dir);
     check_counts(&summary);
     summary
@@ -90,19 +100,9 @@ fn sac_with_pink_noise_solves_mountaincar_continuous() {
 /// for the update (on-policy waiting), so almost nothing arrives too late to train on.
 #[test]
 fn sync_ppo_actors_wait_for_the_update_instead_of_going_stale() {
-    let dir = temp_dir("ppo-wait");
-    let cfg = config_from(&dir, "cartpole-ppo", "total_env_steps = 40000\n[actors]\ncount = 2\n");
-    let run = dir.join("run");
-    let (mut learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
-    let _actors: Vec<Proc> = (0..2).map(|_| start_actor(&url, &[])).collect();
-    let status = learner.wait_exit(Duration::from_secs(300)).expect("the learner finishes its budget");
-    assert!(status.success(), "learner exit status {status}");
-    let s: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run.join("summary.json")).unwrap()).unwrap();
-    check_counts(&s);
+    let s = run_preset("ppo-wait", "cartpole-ppo", "total_env_steps = 40000\n[actors]\ncount = 2\n", false);
     let accepted = s["rollouts_accepted"].as_u64().unwrap();
     let stale = s["rejected"].get("stale").and_then(|v| v.as_u64()).unwrap_or(0);
     // Without the wait, 542 of 664 were stale (measured on CartPole, 60 k steps, 2 actors).
     assert!(stale * 10 <= accepted, "{stale} of {accepted} rollouts stale: {s}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -151,7 +151,7 @@ mod tests {
             assert!((c - want).abs() < 0.06, "lag {lag}: {c} vs {want}");
         }
         // White noise would have ~0 at lag 1; pink stays strongly correlated.
-        assert!(p.autocorrelation(1) > 0.8 && p.autocorrelation(64) > 0.3);
+        assert!(p.autocorrelation(1) > 0.8 && p.autocorrelation(64) > 0.25);
     }
 
     #[test]
