@@ -4,7 +4,10 @@
 //! The environments and the policy run on their own thread (one batched forward pass per
 //! vectorised step, sampling on the actor, behaviour log-probs recorded); the async runtime only
 //! moves bytes: a rollout stream out, acknowledgements and weights in. New weights are swapped
-//! in between unrolls without ever waiting for them. When the learner goes away the actor
+//! in between unrolls; the actor waits for them only where the learner asks it to at `Join`:
+//! in deterministic mode after every rollout, and for sync PPO after its share of a batch (at
+//! most `version_wait_ms`). Continuous policies draw their ε from white or pink noise
+//! (`action_noise`). When the learner goes away the actor
 //! reconnects with exponential backoff and jitter, joins again (a restarted learner may have a
 //! new run id) and carries on, losing at most the rollout in flight.
 
