@@ -237,9 +237,12 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         // Sync PPO trains on `batch_rollouts` rollouts of the current version: each of the
         // expected actors brings its share, then waits for the update instead of collecting
         // rollouts that would arrive stale.
-        rollouts_per_version: match (cfg.algo, cfg.ppo().mode) {
-            (crate::config::Algo::Ppo, crate::config::PpoMode::Sync) if !cfg.learner.deterministic => {
-                cfg.ppo().batch_rollouts.div_ceil(cfg.actors.count.max(1))
+        rollouts_per_version: match cfg.ppo() {
+            p if cfg.algo == crate::config::Algo::Ppo
+                && p.mode == crate::config::PpoMode::Sync
+                && !cfg.learner.deterministic =>
+            {
+                p.batch_rollouts.div_ceil(cfg.actors.count.max(1))
             }
             _ => 0,
         },
@@ -655,9 +658,9 @@ fn report(
         &[],
         shared.connected.load(Ordering::Acquire) as f64,
     );
-    let (accepted, trained) = {
+    let (accepted, trained, rejected) = {
         let st = shared.state();
-        (st.rollouts_accepted, st.rollouts_trained)
+        (st.rollouts_accepted, st.rollouts_trained, st.rejected.clone())
     };
     reporter.prom.gauge_set(
         "herd_rollouts_accepted",
@@ -671,7 +674,7 @@ fn report(
         &[],
         trained as f64,
     );
-    for (reason, n) in shared.state().rejected.clone() {
+    for (reason, n) in rejected {
         reporter.prom.gauge_set(
             "herd_rollouts_rejected",
             "rollouts rejected or dropped, by reason",

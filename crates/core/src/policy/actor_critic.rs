@@ -18,7 +18,7 @@ use super::distributions::{
     sample_gaussian,
 };
 use super::mlp::{Activation, Mlp, MlpInit};
-use super::params::{FileHeader, ParamStore, decode, expect_format, read_file, write_atomic};
+use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
 use super::with_f32_slice;
 use crate::normalizer::RunningMeanStd;
 use crate::{HerdError, Result, Space};
@@ -334,12 +334,7 @@ impl ActorCritic {
     /// The policy as safetensors bytes: parameters, normaliser statistics and a header with
     /// the format version and the architecture.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let header = FileHeader {
-            format: POLICY_FORMAT.into(),
-            format_version: POLICY_FORMAT_VERSION,
-            spec: serde_json::to_value(&self.spec)
-                .map_err(|e| HerdError::format(POLICY_FORMAT, format!("cannot encode spec: {e}")))?,
-        };
+        let header = FileHeader::with_spec(POLICY_FORMAT, POLICY_FORMAT_VERSION, &self.spec)?;
         let mut extra = Vec::new();
         if let Some(n) = &self.obs_norm {
             extra.extend(n.to_tensors("obs_norm")?);
@@ -352,10 +347,7 @@ impl ActorCritic {
 
     /// Rebuilds a policy from [`ActorCritic::to_bytes`] output; `source` names it in errors.
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self> {
-        let (header, _) = decode(bytes, source)?;
-        expect_format(&header, POLICY_FORMAT, POLICY_FORMAT_VERSION, source)?;
-        let spec: PolicySpec = serde_json::from_value(header.spec)
-            .map_err(|e| HerdError::format(source, format!("invalid policy spec: {e}")))?;
+        let spec: PolicySpec = read_spec(bytes, source, POLICY_FORMAT, POLICY_FORMAT_VERSION)?;
         let mut policy = Self::new(spec, 0)?;
         policy.load_weights(bytes, source)?;
         Ok(policy)
@@ -364,10 +356,7 @@ impl ActorCritic {
     /// Overwrites this policy's weights and normalisers from saved bytes, which must have been
     /// written by a policy of exactly the same architecture.
     pub fn load_weights(&mut self, bytes: &[u8], source: &str) -> Result<()> {
-        let (header, _) = decode(bytes, source)?;
-        expect_format(&header, POLICY_FORMAT, POLICY_FORMAT_VERSION, source)?;
-        let spec: PolicySpec = serde_json::from_value(header.spec)
-            .map_err(|e| HerdError::format(source, format!("invalid policy spec: {e}")))?;
+        let spec: PolicySpec = read_spec(bytes, source, POLICY_FORMAT, POLICY_FORMAT_VERSION)?;
         if spec != self.spec {
             return Err(HerdError::format(
                 source,

@@ -30,6 +30,32 @@ pub struct FileHeader {
     pub spec: serde_json::Value,
 }
 
+impl FileHeader {
+    /// The header of a `format` file at `version` whose architecture is `spec`.
+    pub fn with_spec<S: Serialize>(format: &str, version: u32, spec: &S) -> Result<Self> {
+        Ok(Self {
+            format: format.into(),
+            format_version: version,
+            spec: serde_json::to_value(spec)
+                .map_err(|e| HerdError::format(format, format!("cannot encode spec: {e}")))?,
+        })
+    }
+}
+
+/// The architecture a `format` file at `version` records, after checking its format and
+/// version; `source` names the file in errors.
+pub fn read_spec<S: for<'de> Deserialize<'de>>(
+    bytes: &[u8],
+    source: &str,
+    format: &str,
+    version: u32,
+) -> Result<S> {
+    let (header, _) = decode(bytes, source)?;
+    expect_format(&header, format, version, source)?;
+    serde_json::from_value(header.spec)
+        .map_err(|e| HerdError::format(source, format!("invalid {format} spec: {e}")))
+}
+
 /// Trainable parameters by name.
 #[derive(Debug, Clone, Default)]
 pub struct ParamStore {

@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::mlp::{Activation, Mlp, MlpInit};
-use super::params::{FileHeader, ParamStore, decode, expect_format, read_file, write_atomic};
+use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
 use super::with_f32_slice;
 use crate::{HerdError, Result};
 
@@ -162,21 +162,12 @@ impl QNetwork {
 
     /// Safetensors bytes with the architecture in the header.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let header = FileHeader {
-            format: QNET_FORMAT.into(),
-            format_version: QNET_FORMAT_VERSION,
-            spec: serde_json::to_value(&self.spec)
-                .map_err(|e| HerdError::format(QNET_FORMAT, format!("cannot encode spec: {e}")))?,
-        };
-        self.params.to_bytes(&header, &[])
+        self.params.to_bytes(&FileHeader::with_spec(QNET_FORMAT, QNET_FORMAT_VERSION, &self.spec)?, &[])
     }
 
     /// Rebuilds a network from [`QNetwork::to_bytes`] output.
     pub fn from_bytes(bytes: &[u8], source: &str) -> Result<Self> {
-        let (header, _) = decode(bytes, source)?;
-        expect_format(&header, QNET_FORMAT, QNET_FORMAT_VERSION, source)?;
-        let spec: QNetSpec = serde_json::from_value(header.spec)
-            .map_err(|e| HerdError::format(source, format!("invalid Q-network spec: {e}")))?;
+        let spec: QNetSpec = read_spec(bytes, source, QNET_FORMAT, QNET_FORMAT_VERSION)?;
         let net = Self::new(spec, 0)?;
         net.params.load_bytes(bytes, source)?;
         Ok(net)

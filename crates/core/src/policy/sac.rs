@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use super::actor_critic::ActBatch;
 use super::distributions::HALF_LN_2PI;
 use super::mlp::{Activation, Mlp, MlpInit};
-use super::params::{FileHeader, ParamStore, decode, expect_format, read_file, write_atomic};
+use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
 use super::with_f32_slice;
 use crate::{HerdError, Result, Space};
 
@@ -352,7 +352,8 @@ impl SquashedGaussianActor {
     /// The actor as safetensors bytes: parameters and a header with the format version and
     /// the architecture.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        self.params.to_bytes(&header(SAC_ACTOR_FORMAT, SAC_ACTOR_FORMAT_VERSION, &self.spec)?, &[])
+        self.params
+            .to_bytes(&FileHeader::with_spec(SAC_ACTOR_FORMAT, SAC_ACTOR_FORMAT_VERSION, &self.spec)?, &[])
     }
 
     /// Rebuilds an actor from [`Self::to_bytes`] output; `source` names it in errors.
@@ -387,25 +388,4 @@ impl SquashedGaussianActor {
     pub fn load(path: &Path) -> Result<Self> {
         Self::from_bytes(&read_file(path)?, &path.display().to_string())
     }
-}
-
-pub(super) fn header<S: Serialize>(format: &str, version: u32, spec: &S) -> Result<FileHeader> {
-    Ok(FileHeader {
-        format: format.into(),
-        format_version: version,
-        spec: serde_json::to_value(spec)
-            .map_err(|e| HerdError::format(format, format!("cannot encode spec: {e}")))?,
-    })
-}
-
-pub(super) fn read_spec<S: for<'de> Deserialize<'de>>(
-    bytes: &[u8],
-    source: &str,
-    format: &str,
-    version: u32,
-) -> Result<S> {
-    let (header, _) = decode(bytes, source)?;
-    expect_format(&header, format, version, source)?;
-    serde_json::from_value(header.spec)
-        .map_err(|e| HerdError::format(source, format!("invalid {format} spec: {e}")))
 }

@@ -14,8 +14,7 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use super::mlp::{Activation, Mlp, MlpInit};
-use super::params::{ParamStore, read_file, write_atomic};
-use super::sac::{header, read_spec};
+use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
 use crate::{HerdError, Result};
 
 /// File format name of a saved twin critic.
@@ -152,7 +151,7 @@ impl TwinQ {
 
     /// Safetensors bytes with the architecture in the header.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        self.params.to_bytes(&header(TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, &self.spec)?, &[])
+        self.params.to_bytes(&FileHeader::with_spec(TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, &self.spec)?, &[])
     }
 
     /// Rebuilds critics from [`Self::to_bytes`] output.
