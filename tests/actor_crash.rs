@@ -88,6 +88,6 @@ fn killed_actor_is_replaced_and_training_goes_on() {
     let mut learner = learner;
     let st = learner.wait_exit(Duration::from_secs(30)).expect("learner exits on SIGTERM");
     assert!(st.success(), "{st}");
-    assert!(!herd_learner::checkpoint::list(&run).unwrap().is_empty());
+    assert!(!herd_learner::trainer::checkpoint::list(&run).unwrap().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }

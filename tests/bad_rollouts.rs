@@ -7,8 +7,9 @@ mod common;
 use common::*;
 use std::time::Duration;
 
-use herd_core::rollout::{Actions, Rollout, to_wire};
-use herd_core::wire::{PROTOCOL_VERSION, pb};
+use herd_core::rollout::{Actions, Rollout};
+use herd_wire::rollout_to_wire as to_wire;
+use herd_wire::{PROTOCOL_VERSION, pb};
 use tonic::Code;
 
 const TOKEN: &str = "s3cret-token";

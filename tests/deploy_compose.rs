@@ -25,7 +25,7 @@ use deploy_support::*;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use herd_core::wire::pb;
+use herd_wire::pb;
 
 const TEST: &str = "deploy_compose";
 

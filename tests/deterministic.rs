@@ -27,7 +27,7 @@ fn run(cfg: &Path, run_dir: &Path, kill_at: Option<u64>) {
         wait_for(Duration::from_secs(120), "training past the kill point with a checkpoint", || {
             let s = status(&rt, &mut c);
             assert!(!s.finished, "the run finished before the kill point; raise the budget");
-            s.env_steps >= at && herd_learner::checkpoint::list(run_dir).unwrap().len() >= 2
+            s.env_steps >= at && herd_learner::trainer::checkpoint::list(run_dir).unwrap().len() >= 2
         });
         learner.0.kill().unwrap();
         learner.0.wait().unwrap();
@@ -40,7 +40,7 @@ fn run(cfg: &Path, run_dir: &Path, kill_at: Option<u64>) {
 
 /// Every file of the newest checkpoint but `state.json` (wall-clock seconds differ).
 fn final_files(run_dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    let dir = herd_learner::checkpoint::list(run_dir).unwrap().pop().unwrap();
+    let dir = herd_learner::trainer::checkpoint::list(run_dir).unwrap().pop().unwrap();
     std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -58,13 +58,13 @@ fn assert_same(a: &BTreeMap<String, Vec<u8>>, b: &BTreeMap<String, Vec<u8>>, wha
 
 /// Loads the newest checkpoint of `run_dir` into a fresh learner and writes it again.
 fn rewrite_is_identical(run_dir: &Path, out: &Path) {
-    let dir = herd_learner::checkpoint::list(run_dir).unwrap().pop().unwrap();
+    let dir = herd_learner::trainer::checkpoint::list(run_dir).unwrap().pop().unwrap();
     let toml = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     let cfg = herd_learner::config::TrainConfig::parse(&toml, &[]).unwrap();
-    let contents = herd_learner::checkpoint::read(&dir).unwrap();
-    let mut algo = herd_learner::algo::build(&cfg).unwrap();
+    let contents = herd_learner::trainer::checkpoint::read(&dir).unwrap();
+    let mut algo = herd_learner::algorithm::build(&cfg).unwrap();
     algo.load(&contents.files, "test").unwrap();
-    let again = herd_learner::checkpoint::write(
+    let again = herd_learner::trainer::checkpoint::write(
         out,
         &algo.save().unwrap(),
         &contents.state,

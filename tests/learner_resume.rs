@@ -21,12 +21,12 @@ fn killed_learner_resumes_from_its_checkpoint() {
     let _a = start_actor(&url, &[]);
     let _b = start_actor(&url, &[]);
     wait_for(Duration::from_secs(60), "training and a checkpoint", || {
-        status(&rt, &mut c).env_steps > 30_000 && herd_learner::checkpoint::list(&run).unwrap().len() >= 2
+        status(&rt, &mut c).env_steps > 30_000 && herd_learner::trainer::checkpoint::list(&run).unwrap().len() >= 2
     });
     let run_id = status(&rt, &mut c).run_id;
     learner.0.kill().unwrap();
     learner.0.wait().unwrap();
-    let newest = herd_learner::checkpoint::list(&run).unwrap().pop().unwrap();
+    let newest = herd_learner::trainer::checkpoint::list(&run).unwrap().pop().unwrap();
     let saved: serde_json::Value =
         serde_json::from_slice(&std::fs::read(newest.join("state.json")).unwrap()).unwrap();
     let saved_steps = saved["env_steps"].as_u64().unwrap();

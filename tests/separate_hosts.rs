@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use herd_core::wire::pb;
+use herd_wire::pb;
 
 const TEST: &str = "separate_hosts";
 const LEARNER_IP: &str = "10.77.0.1";

@@ -8,7 +8,7 @@ mod common;
 use common::*;
 use std::time::Duration;
 
-use herd_core::wire::pb;
+use herd_wire::pb;
 
 #[test]
 fn actor_trains_over_tls() {

@@ -30,9 +30,9 @@ fn learner_and_an_actor_solve_cartpole() {
     for f in ["config.toml", "metrics.csv", "summary.json"] {
         assert!(run.join(f).exists(), "{f} missing");
     }
-    assert!(!herd_learner::checkpoint::list(&run).unwrap().is_empty());
+    assert!(!herd_learner::trainer::checkpoint::list(&run).unwrap().is_empty());
     let tb = std::fs::read_dir(run.join("tensorboard")).unwrap().next().unwrap().unwrap().path();
-    let scalars = herd_learner::tensorboard::read_scalars(&tb).unwrap();
+    let scalars = herd_learner::telemetry::tensorboard::read_scalars(&tb).unwrap();
     assert!(scalars.iter().any(|(tag, _, _)| tag == "charts/episodic_return"));
     // `herd eval` on the run directory: deterministic episodes of the newest checkpoint.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))

@@ -8,18 +8,26 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use herd_core::wire::pb;
+use herd_wire::pb;
 
-/// The learner binary cargo built for these tests.
+/// The `herd` binary cargo built for these tests (they belong to herd-cli, its package).
+pub fn herd_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_herd"))
+}
+
+/// The `herd-learner` binary, which `cargo test --workspace` builds beside `herd` (it is
+/// herd-learner's, so `-p herd-cli` alone does not build it).
 pub fn learner_bin() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_herd-learner"))
+    let p = herd_bin().with_file_name("herd-learner");
+    assert!(p.exists(), "{} is not built: run the tests with `cargo test --workspace`", p.display());
+    p
 }
 
 /// The actor command: the `herd-actor` binary, which `cargo test --workspace` builds into the
-/// same directory; with `-p herd-learner` alone it is not built, and `herd actor` (the same
+/// same directory; with `-p herd-cli` alone it is not built, and `herd actor` (the same
 /// `run_actor` code) stands in.
 pub fn actor_command() -> Command {
-    let p = learner_bin().with_file_name("herd-actor");
+    let p = herd_bin().with_file_name("herd-actor");
     if p.exists() {
         Command::new(p)
     } else {

@@ -18,7 +18,6 @@ struct Cli {
 fn main() -> Result<()> {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    herd_wire::logging::init();
     run_actor(Cli::parse().args.options())
 }

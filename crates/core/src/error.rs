@@ -38,13 +38,14 @@ pub enum HerdError {
     #[error("{op}: invalid parameter {name} = {value}: {allowed}")]
     InvalidParameter { op: &'static str, name: &'static str, value: String, allowed: &'static str },
 
+    /// The gradients of a loss are NaN or infinite (finite but extreme inputs can overflow
+    /// them); the optimiser skipped the update and left the parameters as they were.
+    #[error("{op}: the gradient norm is {grad_norm}: the loss produced NaN or infinite gradients; the update was skipped")]
+    NonFiniteGradients { op: &'static str, grad_norm: f64 },
+
     /// A saved policy, optimiser or normaliser that does not match what loads it.
     #[error("{path}: {detail}")]
     Format { path: String, detail: String },
-
-    /// A protocol message whose field is missing, malformed or inconsistent.
-    #[error("{field}: {detail}")]
-    Wire { field: String, detail: String },
 
     /// File system errors, with the path.
     #[error("{path}: {source}")]
@@ -62,11 +63,6 @@ impl HerdError {
     /// A [`HerdError::Shape`] for `op`.
     pub fn shape(op: &'static str, detail: impl Into<String>) -> Self {
         HerdError::Shape { op, detail: detail.into() }
-    }
-
-    /// A [`HerdError::Wire`] for a message field.
-    pub fn wire(field: impl Into<String>, detail: impl Into<String>) -> Self {
-        HerdError::Wire { field: field.into(), detail: detail.into() }
     }
 
     /// A [`HerdError::Format`] for the file at `path`.

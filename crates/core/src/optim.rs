@@ -197,12 +197,7 @@ impl Optimizer {
         }
         let grad_norm = sq.sqrt();
         if !grad_norm.is_finite() {
-            return Err(HerdError::InvalidParameter {
-                op: "Optimizer::step",
-                name: "gradients",
-                value: grad_norm.to_string(),
-                allowed: "finite (the loss produced NaN or infinite gradients; the update was skipped)",
-            });
+            return Err(HerdError::NonFiniteGradients { op: "Optimizer::step", grad_norm });
         }
         let scale = match max_grad_norm {
             Some(max) if grad_norm > max => max / (grad_norm + 1e-6),

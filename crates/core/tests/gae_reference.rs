@@ -14,7 +14,7 @@
 
 mod common;
 
-use herd_core::gae::{GaeInput, GaeOutput, GaeParams, gae, gae_alloc};
+use herd_core::advantage::gae::{GaeInput, GaeOutput, GaeParams, gae, gae_alloc};
 use serde_json::Value;
 
 /// Tolerances for the float32 run against the float64 reference (SB3's own float32 path is

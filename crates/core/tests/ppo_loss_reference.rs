@@ -11,7 +11,7 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use herd_core::ppo_loss::{PpoLossInput, PpoLossParams, ppo_loss};
+use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use serde_json::Value;
 
 /// Finite-difference step and tolerance for the gradient check (float64, central

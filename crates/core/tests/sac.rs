@@ -7,11 +7,11 @@
 
 use candle_core::{DType, Device, Tensor};
 use herd_core::HerdError;
-use herd_core::offpolicy::{
+use herd_core::loss::{
     DqnTargetInput, DqnTargetParams, Huber, SacTargetInput, SacTargetParams, default_target_entropy,
     double_dqn_targets, sac_q_targets, sac_temperature_loss,
 };
-use herd_core::policy::sac::{LOG_STD_MAX, LOG_STD_MIN, TANH_LOG_EPS};
+use herd_core::policy::squashed_gaussian::{LOG_STD_MAX, LOG_STD_MIN, TANH_LOG_EPS};
 use herd_core::policy::{ActBatch, SquashedGaussianActor, SquashedGaussianSpec, TwinQ, TwinQSpec};
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;

@@ -10,13 +10,32 @@ pub enum LearnerError {
     Config(String),
     /// A checkpoint that cannot be written or read.
     #[error("checkpoint {path}: {detail}")]
-    Checkpoint { path: String, detail: String },
+    Checkpoint {
+        /// The checkpoint (or file in it).
+        path: String,
+        /// What is wrong.
+        detail: String,
+    },
     /// File system errors, with the path.
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    /// Serving or connecting failed.
+    Io {
+        /// The file or directory.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// Serving failed (binding the address, TLS setup, the server itself).
     #[error("transport: {0}")]
     Transport(String),
+    /// Rollouts that cannot form one batch (none, or of different lengths): a trainer bug.
+    #[error("batch: {0}")]
+    Batch(String),
+    /// A replay buffer holding the other kind of actions than the algorithm needs.
+    #[error("replay: {0}")]
+    Replay(String),
+    /// The trainer thread panicked (a bug: its message is in the log above).
+    #[error("the trainer thread panicked")]
+    TrainerPanicked,
     /// An error from herd-core (tensor maths, policies, files).
     #[error(transparent)]
     Core(#[from] herd_core::HerdError),

@@ -1,33 +1,26 @@
-//! herd-learner: the learner role and the `herd` command-line tool.
+//! herd-learner: the learner role.
 //!
-//! - [`config`]: the TOML training configuration with `--set` overrides.
-//! - [`convert`]: validation of incoming rollouts (the boundary).
-//! - [`algo`]: the interface the trainer drives; [`impala`], [`ppo`], [`dqn`], [`sac`]: the
-//!   synchronous learner cores behind it; [`batch`]: rollouts concatenated for an update.
-//! - [`service`]: thin gRPC handlers; [`run`]: server, trainer thread, checkpoints, shutdown.
-//! - [`checkpoint`], [`state`]: what a run persists; [`bench`]: `herd bench`;
-//!   [`bench_learning`]: `herd bench learning` (time to threshold over seeds).
-//! - [`healthcheck`]: `herd health`, the grpc.health.v1 client for container health checks.
+//! The layers, top to bottom (a module never imports from one above it):
+//!
+//! - [`run`]: wiring only — the run directory, the server on the async runtime, the trainer on
+//!   its own thread, shutdown. [`args`]: the role's command line.
+//! - [`server`]: thin gRPC handlers ([`server::service`]) and `Join` ([`server::join`]); they
+//!   validate at the boundary (`herd_wire::validate`) and enqueue.
+//! - [`trainer`]: the synchronous [`trainer::Trainer`] that feeds the algorithm, publishes
+//!   weights, writes checkpoints ([`trainer::checkpoint`]) and reports; the run's counters
+//!   ([`trainer::state`]) and the state it shares with the server ([`trainer::shared`]).
+//! - [`algorithm`]: the [`algorithm::Algorithm`] trait and IMPALA, PPO, DQN and SAC behind it,
+//!   synchronous and transport-free; [`algorithm::build`] is the one factory.
+//! - [`telemetry`]: TensorBoard event files and the Prometheus endpoint.
+//! - [`config`]: the TOML configuration with `--set` overrides, validated at load.
 
-pub mod algo;
-pub mod batch;
-pub mod bench;
-pub mod bench_learning;
-pub mod checkpoint;
-pub mod cli;
+pub mod algorithm;
+pub mod args;
 pub mod config;
-pub mod convert;
-pub mod dqn;
 pub mod error;
-pub mod healthcheck;
-pub mod impala;
-pub mod ppo;
-pub mod prometheus;
-pub mod replay_feed;
 pub mod run;
-pub mod sac;
-pub mod service;
-pub mod state;
-pub mod tensorboard;
+pub mod server;
+pub mod telemetry;
+pub mod trainer;
 #[cfg(test)]
 mod test_support;

@@ -5,7 +5,7 @@
 use herd_core::HerdRng;
 use herd_core::policy::{ActBatch, random_actions};
 use herd_core::rollout::{Actions as RolloutActions, Rollout};
-use herd_core::vec_env::{Actions, VecEnv};
+use herd_core::env::vec_env::{Actions, VecEnv};
 
 /// T steps of `venv` with random actions, as a rollout with sequence `seq`.
 pub fn random_rollout(venv: &mut VecEnv, t: usize, rng: &mut HerdRng, seq: u64) -> Rollout {

@@ -11,11 +11,13 @@
 
 mod acrobot;
 mod cartpole;
+pub(crate) mod fork_join;
 mod mountain_car;
 mod mountain_car_continuous;
 mod pendulum;
 mod registry;
 mod time_limit;
+pub mod vec_env;
 
 pub use acrobot::Acrobot;
 pub use cartpole::CartPole;

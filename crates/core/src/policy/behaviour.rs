@@ -6,7 +6,7 @@
 use candle_core::{Device, Tensor};
 use rand::Rng;
 
-use super::sac::SquashedGaussianActor;
+use super::squashed_gaussian::SquashedGaussianActor;
 use super::{ActBatch, ActorCritic, QNetwork, with_f32_slice};
 use crate::policy::params::decode;
 use crate::{HerdError, Result, Space};
@@ -31,7 +31,7 @@ impl Behaviour {
                 Ok(Self::ActorCritic(ActorCritic::from_bytes(bytes, source)?))
             }
             super::qnet::QNET_FORMAT => Ok(Self::QNetwork(QNetwork::from_bytes(bytes, source)?)),
-            super::sac::SAC_ACTOR_FORMAT => {
+            super::squashed_gaussian::SAC_ACTOR_FORMAT => {
                 Ok(Self::SquashedGaussian(SquashedGaussianActor::from_bytes(bytes, source)?))
             }
             other => Err(HerdError::format(source, format!("unknown policy format {other:?}"))),
@@ -234,7 +234,7 @@ mod tests {
 
     #[test]
     fn a_squashed_gaussian_uses_the_noise_it_is_given() {
-        use crate::policy::sac::{SquashedGaussianActor, SquashedGaussianSpec};
+        use crate::policy::squashed_gaussian::{SquashedGaussianActor, SquashedGaussianSpec};
         let spec = SquashedGaussianSpec {
             hidden: vec![8],
             ..SquashedGaussianSpec::new(3, vec![-2.0, 0.0], vec![2.0, 1.0])

@@ -1,8 +1,9 @@
 //! Candle policies: the actor-critic MLP ([`ActorCritic`]) for IMPALA and PPO, the Q-network
-//! ([`QNetwork`]) for the DQN family, SAC's squashed Gaussian ([`sac`]) and twin critic
+//! ([`QNetwork`]) for the DQN family, SAC's squashed Gaussian ([`squashed_gaussian`]) and twin critic
 //! ([`twin_q`]), their distributions, initialisation and file format.
 
 pub mod actor_critic;
+pub mod architecture;
 pub mod behaviour;
 pub mod distributions;
 pub mod fast_tanh;
@@ -10,15 +11,16 @@ pub mod init;
 pub mod mlp;
 pub mod params;
 pub mod qnet;
-pub mod sac;
+pub mod squashed_gaussian;
 pub mod twin_q;
 
 pub use actor_critic::{ActBatch, ActorCritic, PolicyOutput, PolicySpec};
+pub use architecture::PolicyArchitecture;
 pub use behaviour::{Behaviour, random_actions};
 pub use mlp::{Activation, Mlp, MlpInit};
 pub use params::{FileHeader, ParamStore};
 pub use qnet::{QNetSpec, QNetwork};
-pub use sac::{SquashedGaussianActor, SquashedGaussianOutput, SquashedGaussianSpec};
+pub use squashed_gaussian::{SquashedGaussianActor, SquashedGaussianOutput, SquashedGaussianSpec};
 pub use twin_q::{TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, TwinQ, TwinQSpec};
 
 use candle_core::{DType, Storage, Tensor};

@@ -7,14 +7,13 @@
 //! the same parameters always serialise to the same bytes.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
-use std::path::Path;
 
 use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::{HerdError, Result};
+pub use crate::io::{read_file, write_atomic};
 
 /// The metadata key of herd's files.
 const META_KEY: &str = "herd";
@@ -203,31 +202,6 @@ pub fn expect_format(header: &FileHeader, format: &str, version: u32, source: &s
         ));
     }
     Ok(())
-}
-
-/// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename,
-/// then fsync of the directory, so a crash leaves either the old file or the new one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |source| HerdError::Io { path: path.display().to_string(), source };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        // Persist the rename itself; not every file system supports syncing a directory.
-        let _ = d.sync_all();
-    }
-    Ok(())
-}
-
-/// Reads a whole file, with its path in the error.
-pub fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| HerdError::Io { path: path.display().to_string(), source })
 }
 
 /// A 1-D f32 tensor on the CPU (for extra tensors such as normaliser statistics).

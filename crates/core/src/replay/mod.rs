@@ -29,12 +29,13 @@
 //! (no frame sharing), which is right for vector observations and doubles the cost of images.
 
 mod persist;
+pub mod sum_tree;
 mod types;
 
 use rand::Rng;
 
-use crate::sum_tree::SumTree;
-use crate::vec_env::Actions;
+use crate::replay::sum_tree::SumTree;
+use crate::env::vec_env::Actions;
 use crate::{HerdError, Result};
 
 pub use types::{

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::OP_NEW;
-use crate::vec_env::Actions;
+use crate::env::vec_env::Actions;
 use crate::{HerdError, Result};
 
 /// The action of one transition.

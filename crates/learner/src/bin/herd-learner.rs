@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 use clap::Parser;
-use herd_learner::cli::{LearnerArgs, learner_main};
+use herd_learner::args::{LearnerArgs, learner_main};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -10,6 +10,6 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 fn main() -> Result<()> {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
-    herd_learner::cli::init_logging();
-    learner_main(LearnerArgs::parse())
+    herd_wire::logging::init();
+    Ok(learner_main(LearnerArgs::parse())?)
 }

@@ -1,0 +1,227 @@
+//! The stepping thread: the VecEnv and the policy (one batched forward pass per vectorised
+//! step, sampling on the actor, behaviour log-probs recorded), one reused set of rollout
+//! buffers, new weights swapped in between unrolls, the deterministic-mode snapshot.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use herd_core::env::GymEnv;
+use herd_core::env::vec_env::{Actions, VecEnv, VecEnvSnapshot};
+use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
+use herd_core::policy::{ActBatch, Behaviour, random_actions};
+use herd_core::rollout::{Actions as RolloutActions, Rollout};
+use herd_core::{HerdRng, Space};
+use herd_wire::{pb, rollout_to_wire};
+use rand::SeedableRng;
+use tokio::sync::watch;
+
+use crate::session::Outbox;
+
+/// Everything a deterministic actor needs to continue exactly (sent with every rollout in
+/// deterministic mode, handed back by a resumed learner).
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct ActorSnapshot {
+    venv: VecEnvSnapshot<GymEnv>,
+    rng: HerdRng,
+    random_steps_left: u64,
+    next_sequence: u64,
+    /// The pink-noise generator's state (pink exploration only).
+    #[serde(default)]
+    noise: Option<PinkNoise>,
+}
+
+/// Collects rollouts until told to stop or the session ends.
+pub(crate) fn stepping_loop(
+    join: &pb::JoinResponse,
+    (o, space): (usize, Space),
+    threads: u32,
+    mut weights: watch::Receiver<Option<Arc<pb::Weights>>>,
+    out: Outbox,
+    stop: &AtomicBool,
+) -> Result<()> {
+    let (t, b) = (join.unroll_length as usize, join.num_envs as usize);
+    let mut venv = VecEnv::make(&join.env_id, b, join.seed, threads as usize)?;
+    if venv.obs_dim() != o || *venv.action_space() != space {
+        bail!("the learner's policy does not fit {}", join.env_id);
+    }
+    let mut rng = HerdRng::seed_from_u64(join.seed ^ 0x9e37_79b9_7f4a_7c15);
+    let mut random_steps_left = join.random_steps;
+    let mut sequence = 0u64;
+    // Pink exploration: one 1/f stream per environment and action dimension.
+    let mut pink = (join.action_noise() == pb::ActionNoise::Pink && space.is_continuous())
+        .then(|| PinkNoise::new(b * space.flat_dim(), DEFAULT_OCTAVES, &mut rng));
+    if !join.resume_state.is_empty() {
+        let snap: ActorSnapshot =
+            serde_json::from_slice(&join.resume_state).context("the learner's resume state")?;
+        venv.restore(snap.venv)?;
+        rng = snap.rng;
+        random_steps_left = snap.random_steps_left;
+        sequence = snap.next_sequence;
+        if snap.noise.is_some() {
+            pink = snap.noise;
+        }
+        tracing::info!(sequence, "restored the deterministic actor state");
+    }
+    let first = weights.borrow_and_update().clone().ok_or_else(|| anyhow!("no weights"))?;
+    let mut policy = Behaviour::from_bytes(&first.safetensors, &format!("weights v{}", first.version))?;
+    if policy.obs_dim() != o {
+        bail!("the weights do not fit {}", join.env_id);
+    }
+    let mut version = first.version;
+    let mut floor = first.exploration_floor;
+    let continuous = space.is_continuous();
+    let a_dim = space.flat_dim();
+    let n_logits = match space {
+        Space::Discrete { n } => n,
+        Space::Box { .. } => 0,
+    };
+    let mut act = ActBatch::default();
+    // One set of buffers, cleared for each unroll (no allocation per rollout once warm).
+    let mut r = Rollout {
+        actor_id: join.actor_id,
+        sequence,
+        policy_version: 0,
+        t,
+        b,
+        obs: Vec::with_capacity((t + 1) * b * o),
+        actions: if continuous {
+            RolloutActions::Continuous(Vec::with_capacity(t * b * a_dim))
+        } else {
+            RolloutActions::Discrete(Vec::with_capacity(t * b))
+        },
+        behaviour_log_probs: Vec::with_capacity(t * b),
+        behaviour_logits: Vec::with_capacity(t * b * n_logits),
+        rewards: Vec::with_capacity(t * b),
+        terminated: Vec::with_capacity(t * b),
+        truncated: Vec::with_capacity(t * b),
+        truncated_final_obs: Vec::new(),
+        episodes: Vec::new(),
+        actor_state: Vec::new(),
+    };
+    let mut first_unroll = true;
+    // Rollouts sent with the current weights version (on-policy waiting).
+    let mut sent_this_version = 0u32;
+    while !stop.load(Ordering::Acquire) {
+        let on_policy_wait = join.rollouts_per_version > 0 && sent_this_version >= join.rollouts_per_version;
+        if (join.synchronous && !first_unroll) || on_policy_wait {
+            // Deterministic mode: the next unroll uses the weights that trained on the last
+            // (waiting as long as it takes). Sync PPO: this actor brought its share of the
+            // batch; wait for the update, but not past `version_wait_ms`.
+            let have = version;
+            let deadline = (!join.synchronous)
+                .then(|| Instant::now() + Duration::from_millis(join.version_wait_ms.into()));
+            loop {
+                if stop.load(Ordering::Acquire) {
+                    return Ok(());
+                }
+                if deadline.is_some_and(|d| Instant::now() >= d) {
+                    break;
+                }
+                let slice = Duration::from_millis(200);
+                let slice =
+                    deadline.map_or(slice, |d| d.saturating_duration_since(Instant::now()).min(slice));
+                let waited = out.rt.block_on(async {
+                    tokio::time::timeout(
+                        slice,
+                        weights.wait_for(|w| w.as_ref().is_some_and(|w| w.version > have)),
+                    )
+                    .await
+                });
+                match waited {
+                    Ok(Ok(_)) => break,
+                    Ok(Err(_)) => return Ok(()),
+                    Err(_) => continue,
+                }
+            }
+        }
+        first_unroll = false;
+        // Swap in the newest weights between unrolls.
+        let newest = weights.borrow_and_update().clone();
+        if let Some(w) = newest.filter(|w| w.version > version) {
+            policy.load_weights(&w.safetensors, &format!("weights v{}", w.version))?;
+            version = w.version;
+            floor = w.exploration_floor;
+            sent_this_version = 0;
+        }
+        let epsilon = join.epsilon.max(floor);
+        r.policy_version = version;
+        r.sequence = sequence;
+        r.obs.clear();
+        match &mut r.actions {
+            RolloutActions::Discrete(a) => a.clear(),
+            RolloutActions::Continuous(a) => a.clear(),
+        }
+        r.behaviour_log_probs.clear();
+        r.behaviour_logits.clear();
+        r.rewards.clear();
+        r.terminated.clear();
+        r.truncated.clear();
+        r.truncated_final_obs.clear();
+        r.episodes.clear();
+        for _ in 0..t {
+            r.obs.extend_from_slice(venv.obs());
+            let noise = match &mut pink {
+                Some(p) => Some(p.next(&mut rng)),
+                None => None,
+            };
+            if random_steps_left > 0 {
+                random_actions(&space, b, &mut rng, noise, &mut act)?;
+                random_steps_left -= 1;
+            } else {
+                policy.act(venv.obs(), epsilon, &mut rng, false, noise, &mut act)?;
+            }
+            r.behaviour_log_probs.extend_from_slice(&act.log_probs);
+            if matches!(policy, Behaviour::ActorCritic(_)) && !continuous {
+                if act.head.len() == b * n_logits {
+                    r.behaviour_logits.extend_from_slice(&act.head);
+                } else {
+                    // A random warm-up step of an actor-critic: uniform logits.
+                    r.behaviour_logits.extend(std::iter::repeat_n(0.0, b * n_logits));
+                }
+            }
+            match &mut r.actions {
+                RolloutActions::Discrete(a) => {
+                    a.extend_from_slice(&act.discrete);
+                    venv.step(Actions::Discrete(&act.discrete))?;
+                }
+                RolloutActions::Continuous(a) => {
+                    a.extend_from_slice(&act.continuous);
+                    venv.step(Actions::Continuous(&act.continuous))?;
+                }
+            }
+            r.rewards.extend_from_slice(venv.rewards());
+            r.terminated.extend_from_slice(venv.terminated());
+            r.truncated.extend_from_slice(venv.truncated());
+            for i in 0..b {
+                if venv.truncated()[i]
+                    && !venv.terminated()[i]
+                    && let Some(f) = venv.final_obs(i)
+                {
+                    r.truncated_final_obs.extend_from_slice(f);
+                }
+            }
+            r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
+        }
+        r.obs.extend_from_slice(venv.obs());
+        sequence += 1;
+        r.actor_state = if join.synchronous {
+            let snap = ActorSnapshot {
+                venv: venv.snapshot(),
+                rng: rng.clone(),
+                random_steps_left,
+                next_sequence: sequence,
+                noise: pink.clone(),
+            };
+            serde_json::to_vec(&snap)?
+        } else {
+            Vec::new()
+        };
+        if !out.send(rollout_to_wire(&r, &join.run_id, o)) {
+            return Ok(());
+        }
+        sent_this_version += 1;
+    }
+    Ok(())
+}

@@ -1,0 +1,84 @@
+//! `herd eval`: deterministic evaluation of a run directory's newest checkpoint or of a policy
+//! file.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, anyhow, bail};
+use clap::Args;
+use herd_core::Env;
+use herd_core::env::vec_env::{Actions, VecEnv};
+use herd_core::policy::{ActBatch, Behaviour};
+use herd_learner::config::TrainConfig;
+use herd_learner::trainer::checkpoint;
+use rand::SeedableRng;
+
+/// `herd eval`'s arguments.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A run directory (its newest checkpoint) or a `policy.safetensors` file.
+    pub path: PathBuf,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Environment id (default: the run's, from its config.toml).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Seed of the evaluation environments.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+}
+
+/// Deterministic evaluation: mean ± std of the returns of `episodes` episodes.
+pub fn eval_main(args: EvalArgs) -> Result<(f64, f64)> {
+    let (policy_file, config_file) = if args.path.is_dir() {
+        let dir = checkpoint::list(&args.path)?
+            .pop()
+            .ok_or_else(|| anyhow!("{}: no checkpoint found", args.path.display()))?;
+        (checkpoint::policy_path(&dir), Some(dir.join("config.toml")))
+    } else {
+        let cfg = args.path.parent().map(|p| p.join("config.toml"));
+        (args.path.clone(), cfg)
+    };
+    let env_id = match (&args.env, config_file.filter(|p| p.exists())) {
+        (Some(e), _) => e.clone(),
+        (None, Some(cfg)) => TrainConfig::load(&cfg, &[])?.env_id,
+        (None, None) => bail!("cannot tell the environment: pass --env"),
+    };
+    let bytes = herd_core::policy::params::read_file(&policy_file)?;
+    let policy = Behaviour::from_bytes(&bytes, &policy_file.display().to_string())?;
+    let returns = evaluate(&policy, &env_id, args.episodes, args.seed)?;
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    println!("{env_id}: {mean:.2} ± {std:.2} over {} episodes ({})", returns.len(), policy_file.display());
+    Ok((mean, std))
+}
+
+/// Returns of `episodes` deterministic episodes (one environment per episode, stepped together).
+pub fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) -> Result<Vec<f64>> {
+    let mut venv = VecEnv::make(env_id, episodes.max(1), seed, 1)?;
+    if venv.obs_dim() != policy.obs_dim() {
+        bail!("the policy expects {} observation values, {env_id} has {}", policy.obs_dim(), venv.obs_dim());
+    }
+    let continuous = venv.action_space().is_continuous();
+    let mut done = vec![None; episodes.max(1)];
+    let mut act = ActBatch::default();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+    let limit = herd_core::make(env_id, 0)?.max_episode_steps().unwrap_or(10_000) as usize + 1;
+    for _ in 0..limit {
+        policy.act(venv.obs(), 0.0, &mut rng, true, None, &mut act)?;
+        if continuous {
+            venv.step(Actions::Continuous(&act.continuous))?;
+        } else {
+            venv.step(Actions::Discrete(&act.discrete))?;
+        }
+        for e in venv.completed_episodes() {
+            done[e.env].get_or_insert(e.episode_return);
+        }
+        if done.iter().all(Option::is_some) {
+            break;
+        }
+    }
+    Ok(done.into_iter().flatten().collect())
+}
+

@@ -1,0 +1,65 @@
+//! `herd status`: a running learner's `Status`, as text or JSON.
+
+use anyhow::Result;
+use clap::Args;
+use herd_wire::{ConnectOptions, pb};
+
+/// `herd status`'s arguments.
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// The learner's URL, e.g. http://127.0.0.1:50051.
+    pub url: String,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Environment variable holding the bearer token.
+    #[arg(long, default_value = "HERD_TOKEN")]
+    pub token_env: String,
+}
+
+/// Prints a running learner's `Status`.
+pub fn status_main(args: StatusArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let opts = ConnectOptions { url: args.url.clone(), token: std::env::var(&args.token_env).ok(), ..Default::default() };
+    let s = rt.block_on(async {
+        let mut client = herd_wire::connect(&opts).await?;
+        Ok::<_, anyhow::Error>(client.status(pb::StatusRequest {}).await?.into_inner())
+    })?;
+    if args.json {
+        let rejected: serde_json::Map<String, serde_json::Value> =
+            s.rejected.iter().map(|r| (r.reason.clone(), r.count.into())).collect();
+        let v = serde_json::json!({
+            "run_id": s.run_id, "env_id": s.env_id, "algo": s.algo, "env_steps": s.env_steps, "sps": s.sps,
+            "updates": s.updates, "policy_version": s.policy_version, "connected_actors": s.connected_actors,
+            "policy_lag_mean": s.policy_lag_mean, "policy_lag_max": s.policy_lag_max,
+            "rollouts_accepted": s.rollouts_accepted, "rollouts_trained": s.rollouts_trained, "rejected": rejected,
+            "mean_return_last20": if s.mean_return_last20.is_finite() { serde_json::json!(s.mean_return_last20) } else { serde_json::Value::Null },
+            "episodes": s.episodes, "queue_depth": s.queue_depth, "wall_seconds": s.wall_seconds, "finished": s.finished,
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "run {} ({} on {}){}",
+            s.run_id,
+            s.algo,
+            s.env_id,
+            if s.finished { ", finished" } else { "" }
+        );
+        println!(
+            "  env steps {}   updates {}   policy version {}   {:.0} SPS",
+            s.env_steps, s.updates, s.policy_version, s.sps
+        );
+        println!("  mean return (last 20) {:.2} over {} episodes", s.mean_return_last20, s.episodes);
+        println!(
+            "  actors {}   policy lag mean {:.2} max {}   queue {}",
+            s.connected_actors, s.policy_lag_mean, s.policy_lag_max, s.queue_depth
+        );
+        println!(
+            "  rollouts accepted {}   trained on {}   rejected {:?}",
+            s.rollouts_accepted,
+            s.rollouts_trained,
+            s.rejected.iter().map(|r| (&r.reason, r.count)).collect::<Vec<_>>()
+        );
+    }
+    Ok(())
+}

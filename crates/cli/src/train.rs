@@ -1,0 +1,149 @@
+//! `herd train`: a learner and `actors.count` actors as separate processes on 127.0.0.1 (the
+//! same code path as separate machines), with live progress and the run's summary at the end.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow, bail};
+use clap::Args;
+use herd_learner::args::LISTENING;
+use herd_learner::config::TrainConfig;
+use herd_learner::run::Summary;
+use herd_wire::{ConnectOptions, pb};
+
+use crate::child::Children;
+
+/// `herd train`'s arguments.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The TOML training config.
+    #[arg(default_value = "configs/cartpole-impala.toml")]
+    pub config: PathBuf,
+    /// Override a config key (repeatable), e.g. `--set seed=3 --set total_env_steps=200000`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Run directory (default: runs/<env>-<algo>-<unix time>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Continue the run in --run-dir from its newest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// No live progress display (plain log lines instead).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `herd train`: a learner and N actors as separate processes on loopback.
+pub fn train_main(args: TrainArgs) -> Result<Summary> {
+    let cfg = TrainConfig::load(&args.config, &args.set)?;
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from(format!("runs/{}-{}-{now}", cfg.env_id.to_lowercase(), cfg.algo.name()))
+    });
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let exe = std::env::current_exe().context("locating the herd executable")?;
+
+    let mut learner_cmd = Command::new(&exe);
+    learner_cmd
+        .arg("learner")
+        .arg("--config")
+        .arg(&args.config)
+        .arg("--listen")
+        .arg("127.0.0.1:0")
+        .arg("--run-dir")
+        .arg(&run_dir);
+    for s in &args.set {
+        learner_cmd.arg("--set").arg(s);
+    }
+    if args.resume {
+        learner_cmd.arg("--resume");
+    }
+    let learner_log = std::fs::File::create(logs.join("learner.log"))?;
+    let mut children = Children::default();
+    let learner = children.spawn(learner_cmd.stdout(Stdio::piped()).stderr(learner_log), false, "the learner")?;
+    let stdout = learner.stdout.take().ok_or_else(|| anyhow!("no learner stdout"))?;
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line)?;
+    let addr = line
+        .trim()
+        .strip_prefix(LISTENING)
+        .ok_or_else(|| anyhow!("the learner did not start (see {})", logs.join("learner.log").display()))?
+        .to_string();
+    let url = format!("http://{addr}");
+    for i in 0..cfg.actors.count {
+        let log = std::fs::File::create(logs.join(format!("actor-{i}.log")))?;
+        let mut cmd = Command::new(&exe);
+        cmd.arg("actor").arg("--learner").arg(&url).stdout(Stdio::null()).stderr(log);
+        children.spawn(&mut cmd, false, "an actor")?;
+    }
+
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let bar = (!args.quiet).then(|| {
+        let bar = indicatif::ProgressBar::new(cfg.total_env_steps);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar
+    });
+    let mut client = None;
+    loop {
+        if let Some(status) = children.get(0).try_wait()? {
+            if !status.success() {
+                bail!("the learner exited with {status} (see {})", logs.join("learner.log").display());
+            }
+            break;
+        }
+        if client.is_none() {
+            client = rt.block_on(herd_wire::connect(&ConnectOptions { url: url.clone(), ..Default::default() })).ok();
+        }
+        if let Some(c) = client.as_mut()
+            && let Ok(s) = rt.block_on(c.status(pb::StatusRequest {}))
+        {
+            let s = s.into_inner();
+            let msg = format!(
+                "{:>8.0} SPS  return {:>7.1}  lag {:.1}  actors {}",
+                s.sps, s.mean_return_last20, s.policy_lag_mean, s.connected_actors
+            );
+            match &bar {
+                Some(b) => {
+                    b.set_position(s.env_steps.min(cfg.total_env_steps));
+                    b.set_message(msg);
+                }
+                None => tracing::info!(env_steps = s.env_steps, "{msg}"),
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    if let Some(b) = &bar {
+        b.finish();
+    }
+    drop(children);
+    let summary: Summary = serde_json::from_slice(
+        &std::fs::read(run_dir.join("summary.json"))
+            .with_context(|| format!("reading {}/summary.json", run_dir.display()))?,
+    )?;
+    println!(
+        "{}: {} env steps in {:.2} s ({:.0} SPS); solved: {}{}; final mean return {:.1}; run dir {}",
+        summary.env_id,
+        summary.env_steps,
+        summary.wall_seconds,
+        summary.sps,
+        summary.solved,
+        summary
+            .solved_at_seconds
+            .map(|s| format!(" at {s:.2} s / {} steps", summary.solved_at_env_steps.unwrap_or(0)))
+            .unwrap_or_default(),
+        summary.final_mean_return.unwrap_or(f64::NAN),
+        run_dir.display()
+    );
+    Ok(summary)
+}
+

@@ -1,0 +1,101 @@
+//! Rollouts concatenated along the environment axis into one time-major batch: row (s, j) is
+//! step s of environment j of the whole batch, the layout V-trace and GAE take.
+
+use herd_core::rollout::{Actions, Rollout};
+
+use crate::error::{LearnerError, Result};
+
+/// `k` rollouts of the same T as one `[T × B]` batch (B = Σ b).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Batch {
+    pub t: usize,
+    pub b: usize,
+    /// `[(T+1) × B × O]`, the last row the bootstrap observations.
+    pub obs: Vec<f32>,
+    /// `[T × B]` discrete actions (empty for continuous).
+    pub discrete: Vec<i64>,
+    /// `[T × B × A]` continuous actions (empty for discrete).
+    pub continuous: Vec<f32>,
+    /// `[T × B]` log μ(a|x).
+    pub behaviour_log_probs: Vec<f32>,
+    /// `[T × B]`.
+    pub rewards: Vec<f32>,
+    /// `[T × B]`.
+    pub terminated: Vec<bool>,
+    /// `[T × B]`.
+    pub truncated: Vec<bool>,
+    /// `[K × O]` final observations of the truncated-not-terminated steps, in (s, j) order of
+    /// the concatenated batch.
+    pub final_obs: Vec<f32>,
+    /// Actor of each of the B columns (for per-actor reward statistics).
+    pub column_actor: Vec<u64>,
+}
+
+impl Batch {
+    /// Concatenates `rollouts` (all of one T) along B.
+    pub fn concat(rollouts: &[Rollout], obs_dim: usize) -> Result<Self> {
+        let first = rollouts.first().ok_or_else(|| LearnerError::Batch("no rollouts".into()))?;
+        let t = first.t;
+        if rollouts.iter().any(|r| r.t != t) {
+            return Err(LearnerError::Batch("rollouts of different lengths in one batch".into()));
+        }
+        let o = obs_dim;
+        let b: usize = rollouts.iter().map(|r| r.b).sum();
+        let n = t * b;
+        let mut out = Batch { t, b, ..Default::default() };
+        out.obs.reserve((t + 1) * b * o);
+        for s in 0..=t {
+            for r in rollouts {
+                out.obs.extend_from_slice(&r.obs[s * r.b * o..(s + 1) * r.b * o]);
+            }
+        }
+        out.behaviour_log_probs.reserve(n);
+        out.rewards.reserve(n);
+        out.terminated.reserve(n);
+        out.truncated.reserve(n);
+        let mut cursor = vec![0usize; rollouts.len()];
+        for s in 0..t {
+            for (ri, r) in rollouts.iter().enumerate() {
+                let row = s * r.b..(s + 1) * r.b;
+                out.behaviour_log_probs.extend_from_slice(&r.behaviour_log_probs[row.clone()]);
+                out.rewards.extend_from_slice(&r.rewards[row.clone()]);
+                out.terminated.extend_from_slice(&r.terminated[row.clone()]);
+                out.truncated.extend_from_slice(&r.truncated[row.clone()]);
+                match &r.actions {
+                    Actions::Discrete(a) => out.discrete.extend_from_slice(&a[row.clone()]),
+                    Actions::Continuous(a) => {
+                        let d = a.len() / (r.t * r.b).max(1);
+                        out.continuous.extend_from_slice(&a[s * r.b * d..(s + 1) * r.b * d]);
+                    }
+                }
+                for i in row {
+                    if r.truncated[i] && !r.terminated[i] {
+                        let k = cursor[ri];
+                        out.final_obs.extend_from_slice(&r.truncated_final_obs[k * o..(k + 1) * o]);
+                        cursor[ri] += 1;
+                    }
+                }
+            }
+        }
+        for r in rollouts {
+            out.column_actor.extend(std::iter::repeat_n(r.actor_id, r.b));
+        }
+        Ok(out)
+    }
+
+    /// Transitions (T × B).
+    pub fn len(&self) -> usize {
+        self.t * self.b
+    }
+
+    /// True for an empty batch.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// `[T × B]` flags: the step was truncated and not terminated (bootstrapped from its final
+    /// observation).
+    pub fn truncated_only(&self) -> Vec<bool> {
+        self.terminated.iter().zip(&self.truncated).map(|(&te, &tr)| tr && !te).collect()
+    }
+}

@@ -1,0 +1,201 @@
+//! IMPALA's learner step (Espeholt et al. 2018): V-trace targets from the learner's current
+//! value estimates, then one gradient step on
+//!
+//! ```text
+//! L = −mean_s ρ̄_s^pg-clipped advantage_s · log π(a_s|x_s)          (policy gradient, eq. 4)
+//!     + baseline_coef · ½ mean_s (v_s − V(x_s))²                     (baseline)
+//!     − entropy_coef · mean_s H(π(·|x_s))                            (entropy bonus)
+//! ```
+//!
+//! Synchronous and transport-free: [`ImpalaLearner::learn`] takes validated rollouts and
+//! returns metrics, so tests drive it in-process and the server runs it on its own thread.
+//!
+//! Truncation: a step that ended by the time limit is bootstrapped from the value of its final
+//! observation, folded into the reward (`r + γ·V(x_final)`) with the trace cut there, as SB3
+//! does for GAE.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Tensor};
+use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
+use herd_core::policy::{ActorCritic, PolicySpec, with_f32_slice};
+use herd_core::rollout::Rollout;
+use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
+use herd_core::policy::PolicyArchitecture;
+
+use super::batch::Batch;
+use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};
+use super::{Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
+use crate::config::{ImpalaConfig, OptimizerName, ScheduleName};
+use crate::error::Result;
+
+/// The learner's model and optimiser.
+#[derive(Debug)]
+pub struct ImpalaLearner {
+    pub policy: ActorCritic,
+    pub optimizer: Optimizer,
+    cfg: ImpalaConfig,
+    schedule: LrSchedule,
+    vtrace_out: VTraceOutput<f32>,
+    /// Rollouts gathered for the next update (`batch_rollouts` of them).
+    pending: Vec<Rollout>,
+}
+
+impl ImpalaLearner {
+    /// A new learner with a freshly initialised policy.
+    pub fn new(spec: PolicySpec, cfg: ImpalaConfig, seed: u64) -> Result<Self> {
+        let policy = ActorCritic::new(spec, seed)?;
+        let kind = match cfg.optimizer {
+            OptimizerName::Adam => {
+                OptimizerKind::Adam { beta1: 0.9, beta2: 0.999, eps: cfg.adam_eps, weight_decay: 0.0 }
+            }
+            OptimizerName::Rmsprop => {
+                OptimizerKind::RmsProp { alpha: cfg.rmsprop_alpha, eps: cfg.rmsprop_eps }
+            }
+        };
+        let optimizer = Optimizer::new(kind, policy.params())?;
+        let schedule = match cfg.lr_schedule {
+            ScheduleName::Constant => LrSchedule::Constant,
+            ScheduleName::Linear => LrSchedule::Linear { final_fraction: 0.0 },
+        };
+        Ok(Self {
+            policy,
+            optimizer,
+            cfg,
+            schedule,
+            vtrace_out: VTraceOutput::zeros(0, 0),
+            pending: Vec::new(),
+        })
+    }
+
+    /// One update on `rollouts` (same T; concatenated along B). `progress` ∈ [0, 1] is the
+    /// fraction of the step budget used, for the learning-rate schedule.
+    pub fn learn(&mut self, rollouts: &[Rollout], progress: f64) -> Result<LearnMetrics> {
+        let o = self.policy.spec().obs_dim;
+        let batch = Batch::concat(rollouts, o)?;
+        let (t, b, n) = (batch.t, batch.b, batch.len());
+        let dev = Device::Cpu;
+        let trunc_only = batch.truncated_only();
+        let done: Vec<bool> = batch.terminated.iter().zip(&batch.truncated).map(|(&a, &b)| a || b).collect();
+        let Batch {
+            obs, discrete, continuous, behaviour_log_probs: behaviour, mut rewards, final_obs, ..
+        } = batch;
+
+        let obs_t = Tensor::from_vec(obs, ((t + 1) * b, o), &dev)?;
+        let out = self.policy.forward(&obs_t)?;
+        let head = out.head.narrow(0, 0, n)?;
+        let values = out.value.narrow(0, 0, n)?;
+        let bootstrap: Vec<f32> = out.value.narrow(0, n, b)?.to_vec1()?;
+        let actions_t = actions_tensor(discrete, continuous, n)?;
+        let logp = self.policy.log_prob(&head, &actions_t)?;
+        let logp_v: Vec<f32> = logp.to_vec1()?;
+        let values_v: Vec<f32> = values.to_vec1()?;
+
+        let gamma = self.cfg.gamma as f32;
+        if !final_obs.is_empty() {
+            let k = final_obs.len() / o;
+            let v_final = self.policy.value(&Tensor::from_vec(final_obs, (k, o), &dev)?)?;
+            let mut v_final_iter = Vec::with_capacity(k);
+            with_f32_slice(&v_final, |v| v_final_iter.extend_from_slice(v))?;
+            let mut it = v_final_iter.into_iter();
+            for (r, &tr) in rewards.iter_mut().zip(&trunc_only) {
+                if tr {
+                    *r += gamma * it.next().unwrap_or(0.0);
+                }
+            }
+        }
+        let discounts: Vec<f32> = done.iter().map(|&d| if d { 0.0 } else { gamma }).collect();
+        let log_rhos: Vec<f32> = logp_v.iter().zip(&behaviour).map(|(p, m)| p - m).collect();
+        let params = VTraceParams {
+            clip_rho_threshold: Some(self.cfg.clip_rho_threshold),
+            clip_pg_rho_threshold: Some(self.cfg.clip_pg_rho_threshold),
+            clip_c_threshold: Some(self.cfg.clip_c_threshold),
+            lambda: self.cfg.lambda,
+            pg_advantage: PgAdvantage::Paper,
+        };
+        if self.vtrace_out.vs.len() != n {
+            self.vtrace_out = VTraceOutput::zeros(t, b);
+        }
+        let input = VTraceInput {
+            log_rhos: &log_rhos,
+            discounts: &discounts,
+            rewards: &rewards,
+            values: &values_v,
+            bootstrap_value: &bootstrap,
+            t,
+            b,
+        };
+        vtrace(&input, &params, &mut self.vtrace_out)?;
+
+        let vs = Tensor::from_slice(&self.vtrace_out.vs, n, &dev)?;
+        if self.cfg.normalize_advantages && n > 1 {
+            let a = &mut self.vtrace_out.pg_advantages;
+            let mean = a.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+            let var = a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let scale = 1.0 / (var.sqrt() + 1e-8);
+            a.iter_mut().for_each(|x| *x = ((*x as f64 - mean) * scale) as f32);
+        }
+        let adv = Tensor::from_slice(&self.vtrace_out.pg_advantages, n, &dev)?;
+        let policy_loss = (logp * adv)?.mean_all()?.neg()?;
+        let baseline_loss = ((vs - &values)?.sqr()?.mean_all()? * 0.5)?;
+        let entropy = self.policy.entropy(&head)?.mean_all()?;
+        let loss = ((&policy_loss + (&baseline_loss * self.cfg.baseline_coef)?)?
+            - (&entropy * self.cfg.entropy_coef)?)?;
+        let grads = loss.backward()?;
+        let lr = self.schedule.lr(self.cfg.lr, progress);
+        let stats = self.optimizer.step(self.policy.params(), &grads, lr, Some(self.cfg.max_grad_norm))?;
+
+        let mean_rho = log_rhos.iter().map(|&x| (x as f64).exp()).sum::<f64>() / n as f64;
+        let approx_kl = -log_rhos.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        Ok(LearnMetrics {
+            policy_loss: policy_loss.to_scalar::<f32>()? as f64,
+            baseline_loss: baseline_loss.to_scalar::<f32>()? as f64,
+            entropy: entropy.to_scalar::<f32>()? as f64,
+            grad_norm: stats.grad_norm,
+            learning_rate: lr,
+            mean_rho,
+            approx_kl,
+            extra: 0.0,
+            env_steps: n as u64,
+        })
+    }
+}
+
+impl Algorithm for ImpalaLearner {
+    fn offer(&mut self, rollout: Rollout, _age: RolloutAge) -> Result<Intake> {
+        // V-trace corrects for any lag the trainer let through (learner.max_policy_lag).
+        self.pending.push(rollout);
+        Ok(Intake::Used)
+    }
+
+    fn train(&mut self, progress: f64) -> Result<Option<Trained>> {
+        if self.pending.len() < self.cfg.batch_rollouts as usize {
+            return Ok(None);
+        }
+        let batch = std::mem::take(&mut self.pending);
+        let metrics = self.learn(&batch, progress)?;
+        Ok(Some(Trained { updates: 1, metrics }))
+    }
+
+    fn at_boundary(&self) -> bool {
+        self.pending.is_empty()
+    }
+
+    fn actor_weights(&self) -> Result<Vec<u8>> {
+        Ok(self.policy.to_bytes()?)
+    }
+
+    fn architecture(&self) -> PolicyArchitecture {
+        PolicyArchitecture::ActorCritic(self.policy.spec().clone())
+    }
+
+    fn save(&self) -> Result<Vec<(String, Vec<u8>)>> {
+        save_actor_critic(&self.policy, &self.optimizer)
+    }
+
+    fn load(&mut self, files: &BTreeMap<String, Vec<u8>>, source: &str) -> Result<()> {
+        load_actor_critic(&mut self.policy, &mut self.optimizer, files, source)?;
+        self.pending.clear();
+        Ok(())
+    }
+}

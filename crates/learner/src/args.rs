@@ -1,0 +1,53 @@
+//! The learner role's command line, shared by `herd-learner` and `herd learner`.
+
+use std::io::Write;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use crate::config::TrainConfig;
+use crate::error::Result;
+use crate::run::{LearnerOptions, run_learner};
+
+/// The line the learner prints on stdout once it accepts calls.
+pub const LISTENING: &str = "herd-learner listening on ";
+
+/// `herd-learner`'s arguments.
+#[derive(Debug, clap::Parser)]
+#[command(name = "herd-learner", version, about = "The herd learner: trains from actors' rollouts over gRPC")]
+pub struct LearnerArgs {
+    /// The TOML training config.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Address to serve gRPC on (port 0: any free port; the chosen one is printed).
+    #[arg(long, default_value = "0.0.0.0:50051")]
+    pub listen: SocketAddr,
+    /// Directory for checkpoints, metrics and the resolved config.
+    #[arg(long, default_value = "runs/learner")]
+    pub run_dir: PathBuf,
+    /// Continue from the newest checkpoint in the run directory.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override a config key: `--set impala.lr=3e-4` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+/// Runs a learner in this process until its budget is reached or a signal arrives.
+pub fn learner_main(args: LearnerArgs) -> Result<()> {
+    let config = TrainConfig::load(&args.config, &args.set)?;
+    let summary = run_learner(
+        LearnerOptions { config, listen: args.listen, run_dir: args.run_dir, resume: args.resume },
+        |addr| {
+            println!("{LISTENING}{addr}");
+            let _ = std::io::stdout().flush();
+        },
+    )?;
+    tracing::info!(
+        env_steps = summary.env_steps,
+        solved = summary.solved,
+        wall_seconds = summary.wall_seconds,
+        "learner finished"
+    );
+    Ok(())
+}
+

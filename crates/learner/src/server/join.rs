@@ -1,0 +1,171 @@
+//! `Join`: an actor's first call. It checks the protocol version, issues the actor id and
+//! answers with everything a stateless actor needs (environment, shapes, seed, policy
+//! architecture, the algorithm's [`ActorHints`], the deterministic resume state).
+
+use std::sync::atomic::Ordering;
+
+use herd_core::policy::PolicyArchitecture;
+use herd_wire::{PROTOCOL_VERSION, pb};
+use tonic::Status;
+
+use crate::algorithm::ActorHints;
+use crate::trainer::Shared;
+
+/// The longest an on-policy actor waits for new weights before collecting anyway (a lost
+/// actor must not stall the others: without its share the batch fills with their extra ones).
+pub const VERSION_WAIT_MS: u32 = 1000;
+
+/// What `Join` answers besides the run id and actor id.
+#[derive(Debug, Clone)]
+pub struct JoinTemplate {
+    /// The environment id.
+    pub env_id: String,
+    /// B, environments per actor.
+    pub num_envs: u32,
+    /// T, steps per rollout.
+    pub unroll_length: u32,
+    /// The run's seed (each actor gets its own stream from it).
+    pub seed: u64,
+    /// The policy the actors run.
+    pub policy: PolicyArchitecture,
+    /// `learner.max_policy_lag`.
+    pub max_policy_lag: u64,
+    /// Suggested environment threads.
+    pub env_threads: u32,
+    /// Deterministic mode.
+    pub synchronous: bool,
+    /// Actors the run expects (the warm-up is split among them).
+    pub actors: u32,
+    /// What the algorithm asks of its actors (ε, noise, warm-up, on-policy waiting).
+    pub hints: ActorHints,
+}
+
+/// Answers a `Join`: a new actor id, and the run as `template` describes it.
+pub fn join(
+    shared: &Shared,
+    template: &JoinTemplate,
+    run_id: &str,
+    req: pb::JoinRequest,
+) -> Result<pb::JoinResponse, Status> {
+    if req.protocol_version != PROTOCOL_VERSION {
+        return Err(Status::failed_precondition(format!(
+            "protocol version mismatch: actor speaks {}, learner speaks {PROTOCOL_VERSION}",
+            req.protocol_version
+        )));
+    }
+    let actor_id = {
+        let mut st = shared.state();
+        let id = st.next_actor_id;
+        st.next_actor_id += 1;
+        id
+    };
+    let t = template;
+    let epsilon = t.hints.ape_x.map_or(0.0, |a| a.epsilon_of(actor_id));
+    let random_steps = {
+        let left = t.hints.learning_starts.saturating_sub(shared.state().env_steps);
+        let per_step = t.num_envs as u64 * t.actors.max(1) as u64;
+        left.div_ceil(per_step.max(1))
+    };
+    let resume_state = if t.synchronous {
+        shared.actor_resume.lock().map(|a| a.clone()).unwrap_or_default()
+    } else {
+        Vec::new()
+    };
+    tracing::info!(actor_id, build = %req.build, host = %req.hostname, epsilon, random_steps, resumes = !resume_state.is_empty(), "actor joined");
+    Ok(pb::JoinResponse {
+        protocol_version: PROTOCOL_VERSION,
+        run_id: run_id.to_string(),
+        actor_id,
+        env_id: t.env_id.clone(),
+        num_envs: t.num_envs,
+        unroll_length: t.unroll_length,
+        // Every actor gets its own stream of environment seeds.
+        seed: t.seed.wrapping_add(actor_id.wrapping_mul(1_000_003)),
+        policy: Some((&t.policy).into()),
+        weights_version: shared.weights_version.load(Ordering::Acquire),
+        max_policy_lag: t.max_policy_lag,
+        env_threads: t.env_threads,
+        synchronous: t.synchronous,
+        epsilon,
+        random_steps,
+        resume_state,
+        resume_sequence: 0,
+        action_noise: pb::ActionNoise::from(t.hints.action_noise) as i32,
+        rollouts_per_version: t.hints.rollouts_per_version,
+        version_wait_ms: VERSION_WAIT_MS,
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use herd_core::Space;
+    use herd_core::policy::PolicySpec;
+
+    use super::*;
+    use crate::algorithm::ApeX;
+
+    fn template(hints: ActorHints) -> JoinTemplate {
+        JoinTemplate {
+            env_id: "CartPole-v1".into(),
+            num_envs: 4,
+            unroll_length: 8,
+            seed: 7,
+            policy: PolicyArchitecture::ActorCritic(PolicySpec::new(4, Space::Discrete { n: 2 })),
+            max_policy_lag: 10,
+            env_threads: 1,
+            synchronous: false,
+            actors: 2,
+            hints,
+        }
+    }
+
+    fn request(version: u32) -> pb::JoinRequest {
+        pb::JoinRequest { protocol_version: version, build: "test".into(), hostname: "h".into() }
+    }
+
+    #[test]
+    fn join_issues_consecutive_ids_and_own_seeds() {
+        let shared = Shared::default();
+        let t = template(ActorHints::default());
+        let a = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        let b = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        assert_eq!((a.actor_id, b.actor_id), (0, 1));
+        assert_ne!(a.seed, b.seed);
+        assert_eq!(a.run_id, "run");
+        assert_eq!(shared.state().next_actor_id, 2);
+        let arch = PolicyArchitecture::try_from(a.policy.as_ref().unwrap()).unwrap();
+        assert_eq!(arch, t.policy);
+    }
+
+    #[test]
+    fn join_refuses_another_protocol_version() {
+        let shared = Shared::default();
+        let e = join(&shared, &template(ActorHints::default()), "run", request(PROTOCOL_VERSION + 1)).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("protocol version mismatch"), "{e}");
+        assert_eq!(shared.state().next_actor_id, 0, "no id is spent on a refused actor");
+    }
+
+    #[test]
+    fn join_hands_out_the_algorithms_hints() {
+        let shared = Shared::default();
+        shared.state().env_steps = 100;
+        let hints = ActorHints {
+            ape_x: Some(ApeX { epsilon: 0.4, alpha: 7.0, actors: 2 }),
+            learning_starts: 1000,
+            rollouts_per_version: 3,
+            action_noise: herd_core::noise::ActionNoise::Pink,
+            ..ActorHints::default()
+        };
+        let t = template(hints);
+        let a = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        let b = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        assert_eq!(a.epsilon, 0.4);
+        assert!((b.epsilon - 0.4f64.powf(8.0)).abs() < 1e-15);
+        // 900 warm-up steps left over 2 actors × 4 envs: ⌈900 / 8⌉ vectorised steps each.
+        assert_eq!(a.random_steps, 113);
+        assert_eq!(a.rollouts_per_version, 3);
+        assert_eq!(a.action_noise, pb::ActionNoise::Pink as i32);
+    }
+}

@@ -1,0 +1,342 @@
+//! The trainer: the synchronous core that turns validated rollouts into updates and weights.
+//!
+//! [`Trainer::on_rollout`] takes one rollout (staleness, the algorithm's intake, the run's
+//! counters and episode returns, the updates now due, publishing, reporting and periodic
+//! checkpoints); [`Trainer::finish`] writes the final checkpoint and `summary.json`. It knows
+//! nothing of sockets: [`run_thread`] feeds it from the server's queue on its own thread, and a
+//! test can drive it in-process. The trainer is the only writer of the run's training counters
+//! (steps, updates, episodes, weights version); the server only counts what it accepts or
+//! rejects at the boundary.
+
+pub mod checkpoint;
+mod publish;
+mod report;
+pub mod shared;
+pub mod state;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use herd_core::rollout::Rollout;
+use serde::{Deserialize, Serialize};
+use tokio::sync::{mpsc, watch};
+
+pub use publish::Publisher;
+use report::{Reporter, report};
+pub use shared::{Age, Shared};
+use state::RunState;
+
+use crate::algorithm::{Algorithm, Intake, LearnMetrics, RolloutAge};
+use crate::config::TrainConfig;
+use crate::error::{LearnerError, Result};
+use crate::telemetry::prometheus::MetricsRegistry;
+
+/// What a finished run reports (also written as `summary.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Summary {
+    /// The run's id.
+    pub run_id: String,
+    /// Its environment.
+    pub env_id: String,
+    /// Its algorithm.
+    pub algo: String,
+    /// Environment steps trained on.
+    pub env_steps: u64,
+    /// Gradient updates applied.
+    pub updates: u64,
+    /// Training seconds, summed over resumes.
+    pub wall_seconds: f64,
+    /// `env_steps / wall_seconds`.
+    pub sps: f64,
+    /// Whether the mean of 20 training returns reached the threshold.
+    pub solved: bool,
+    /// When it first did, in environment steps.
+    pub solved_at_env_steps: Option<u64>,
+    /// When it first did, in seconds.
+    pub solved_at_seconds: Option<f64>,
+    /// Mean return of the last 20 training episodes.
+    pub final_mean_return: Option<f64>,
+    /// Completed training episodes.
+    pub episodes: u64,
+    /// Rollouts accepted into the queue.
+    pub rollouts_accepted: u64,
+    /// Rollouts the algorithm trained on.
+    #[serde(default)]
+    pub rollouts_trained: u64,
+    /// Rejected or dropped rollouts by reason.
+    pub rejected: std::collections::BTreeMap<String, u64>,
+}
+
+/// Whether the run goes on after a rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// Keep feeding rollouts.
+    Running,
+    /// The step budget is reached: call [`Trainer::finish`].
+    BudgetReached,
+}
+
+/// The state a checkpoint takes: the counters and the actor state as of the last boundary.
+#[derive(Debug, Clone, Default)]
+struct Boundary {
+    state: RunState,
+    actor_state: Vec<u8>,
+}
+
+/// The synchronous trainer (see the module docs).
+#[derive(Debug)]
+pub struct Trainer {
+    algo: Box<dyn Algorithm>,
+    shared: Arc<Shared>,
+    publisher: Publisher,
+    cfg: TrainConfig,
+    run_dir: PathBuf,
+    config_toml: String,
+    reporter: Reporter,
+    last_ckpt: Instant,
+    boundary: Boundary,
+    /// Version of the newest weights that differ from the ones before (an update happened).
+    last_update_version: u64,
+    metrics: LearnMetrics,
+}
+
+impl Trainer {
+    /// A trainer for `algo` (fresh or restored), whose counters are already in `shared`.
+    pub fn new(
+        algo: Box<dyn Algorithm>,
+        shared: Arc<Shared>,
+        publisher: Publisher,
+        cfg: TrainConfig,
+        run_dir: PathBuf,
+        prom: MetricsRegistry,
+    ) -> Result<Self> {
+        let config_toml = cfg.to_toml()?;
+        let mut reporter = Reporter::new(&run_dir, prom)?;
+        reporter.last_steps = shared.state().env_steps;
+        let boundary = Boundary {
+            state: shared.state().clone(),
+            actor_state: shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone(),
+        };
+        let last_update_version = shared.weights_version.load(Ordering::Acquire);
+        Ok(Self {
+            algo,
+            shared,
+            publisher,
+            cfg,
+            run_dir,
+            config_toml,
+            reporter,
+            last_ckpt: Instant::now(),
+            boundary,
+            last_update_version,
+            metrics: LearnMetrics::default(),
+        })
+    }
+
+    /// Takes one validated rollout; `queue_len` is how many wait behind it (for the figures).
+    pub fn on_rollout(&mut self, r: Rollout, queue_len: usize) -> Result<Progress> {
+        let shared = self.shared.clone();
+        let deterministic = self.cfg.learner.deterministic;
+        let lag = match shared.age(r.policy_version) {
+            Age::Fresh { lag } => lag,
+            // The service refuses rollouts from the future; one can only be stale by now.
+            Age::Stale | Age::Future { .. } => {
+                shared.state().reject("stale");
+                return Ok(Progress::Running);
+            }
+        };
+        let age = RolloutAge { versions_behind: lag, before_last_update: r.policy_version < self.last_update_version };
+        let steps = r.env_steps();
+        let episodes = r.episodes.clone();
+        let actor_state = if deterministic { Some(r.actor_state.clone()) } else { None };
+        match self.algo.offer(r, age)? {
+            Intake::Dropped(reason) => {
+                shared.state().reject(reason);
+                if !deterministic {
+                    return Ok(Progress::Running);
+                }
+            }
+            Intake::Used => {
+                {
+                    let mut live = shared.live();
+                    live.lag_sum += lag as f64;
+                    live.lag_count += 1;
+                    live.lag_max = live.lag_max.max(lag);
+                    live.queue_depth = queue_len as u32;
+                }
+                let threshold = self.cfg.solve_threshold();
+                let seconds = shared.wall_seconds();
+                let mut st = shared.state();
+                st.env_steps += steps;
+                st.rollouts_trained += 1;
+                let now = st.env_steps;
+                for (ret, _) in episodes {
+                    if st.record_episode(ret, threshold, now, seconds) {
+                        tracing::info!(env_steps = now, seconds, "solved: mean of the last 20 returns reached {threshold}");
+                    }
+                }
+                drop(st);
+                if let Some(a) = actor_state {
+                    *shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()) = a;
+                }
+            }
+        }
+        // Every update that is now due.
+        let progress = (shared.state().env_steps as f64 / self.cfg.total_env_steps as f64).min(1.0);
+        let trained = match self.algo.train(progress) {
+            Ok(t) => t,
+            Err(LearnerError::Core(herd_core::HerdError::NonFiniteGradients { .. })) => {
+                // Finite but extreme inputs (a reward near f32::MAX) overflowed the gradients:
+                // the update was skipped; count it and go on.
+                tracing::warn!("non-finite gradients: update skipped");
+                shared.state().reject("non_finite_gradients");
+                None
+            }
+            Err(e) => return Err(e),
+        };
+        let (updates, env_steps, done) = {
+            let mut st = shared.state();
+            if let Some(t) = &trained {
+                st.updates += t.updates;
+            }
+            (st.updates, st.env_steps, st.env_steps >= self.cfg.total_env_steps)
+        };
+        if let Some(t) = &trained {
+            self.metrics = t.metrics;
+            shared.live().last = self.metrics;
+        }
+        let every = self.cfg.learner.publish_every as u64;
+        let publish = trained.is_some_and(|t| t.updates > 0 && (updates.is_multiple_of(every) || t.updates >= every || done));
+        // A deterministic actor waits for a new version after every rollout.
+        if publish || deterministic {
+            let hints = self.algo.actor_hints(progress);
+            let version = self.publisher.publish(&shared, self.algo.actor_weights()?, hints.exploration_floor, done);
+            if trained.is_some_and(|t| t.updates > 0) {
+                self.last_update_version = version;
+            }
+        }
+        if self.algo.at_boundary() {
+            self.boundary.state = shared.state().clone();
+            self.boundary.actor_state = shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        }
+        let dt = self.reporter.last_time.elapsed().as_secs_f64();
+        if dt >= 1.0 || done {
+            report(&mut self.reporter, &shared, &self.metrics, env_steps, updates, dt, queue_len);
+        }
+        if self.algo.at_boundary() && self.last_ckpt.elapsed().as_secs_f64() >= self.cfg.learner.checkpoint_every_seconds {
+            self.save()?;
+            self.last_ckpt = Instant::now();
+        }
+        if done {
+            shared.budget_reached.store(true, Ordering::Release);
+            shared.finished.store(true, Ordering::Release);
+            return Ok(Progress::BudgetReached);
+        }
+        Ok(Progress::Running)
+    }
+
+    /// A checkpoint as of the last boundary.
+    fn save(&self) -> Result<()> {
+        let shared = &self.shared;
+        let mut st = self.boundary.state.clone();
+        st.wall_seconds_before = shared.wall_seconds();
+        // Counters that only grow (rejections, accepted rollouts) are taken as of now.
+        {
+            let now = shared.state();
+            st.rejected = now.rejected.clone();
+            st.rollouts_accepted = now.rollouts_accepted;
+            st.next_actor_id = now.next_actor_id;
+            st.weights_version = now.weights_version;
+        }
+        let keep = self.cfg.learner.keep_checkpoints as usize;
+        let dir = checkpoint::write(&self.run_dir, &self.algo.save()?, &st, &self.boundary.actor_state, &self.config_toml, keep)?;
+        tracing::info!(checkpoint = %dir.display(), "checkpoint written");
+        Ok(())
+    }
+
+    /// The final checkpoint (as of the last boundary) and `summary.json`.
+    pub fn finish(self) -> Result<Summary> {
+        self.save()?;
+        let summary = summarize(&self.shared);
+        write_summary(&self.run_dir, &summary)?;
+        Ok(summary)
+    }
+}
+
+fn write_summary(run_dir: &Path, summary: &Summary) -> Result<()> {
+    let json = serde_json::to_vec_pretty(summary)
+        .map_err(|e| LearnerError::Checkpoint { path: "summary.json".into(), detail: e.to_string() })?;
+    herd_core::io::write_atomic(&run_dir.join("summary.json"), &json)?;
+    Ok(())
+}
+
+fn summarize(shared: &Shared) -> Summary {
+    let wall = shared.wall_seconds();
+    let st = shared.state().clone();
+    Summary {
+        run_id: st.run_id.clone(),
+        env_id: shared.env_id.clone(),
+        algo: shared.algo.clone(),
+        env_steps: st.env_steps,
+        updates: st.updates,
+        wall_seconds: wall,
+        sps: st.env_steps as f64 / wall.max(1e-9),
+        solved: st.solved_at_env_steps.is_some(),
+        solved_at_env_steps: st.solved_at_env_steps,
+        solved_at_seconds: st.solved_at_seconds,
+        final_mean_return: (!st.recent_returns.is_empty()).then(|| st.mean_recent_return()),
+        episodes: st.episodes,
+        rollouts_accepted: st.rollouts_accepted,
+        rollouts_trained: st.rollouts_trained,
+        rejected: st.rejected.clone(),
+    }
+}
+
+/// Feeds `trainer` from the server's queue until the budget is reached, training fails or
+/// `stop` is set; then closes the queue, writes the final checkpoint and sets `stop`, so the
+/// server never outlives its trainer. Runs on the trainer's own thread (`rt` is the server's
+/// runtime, used only to wait on the queue).
+pub fn run_thread(
+    mut trainer: Trainer,
+    mut queue: mpsc::Receiver<Rollout>,
+    stop: Arc<watch::Sender<bool>>,
+    rt: tokio::runtime::Handle,
+) -> Result<Summary> {
+    // However this thread ends (an error, even a panic), the server is told to stop.
+    struct StopOnDrop(Arc<watch::Sender<bool>>, Arc<Shared>);
+    impl Drop for StopOnDrop {
+        fn drop(&mut self) {
+            self.1.finished.store(true, Ordering::Release);
+            let _ = self.0.send(true);
+        }
+    }
+    let shared = trainer.shared.clone();
+    let _guard = StopOnDrop(stop.clone(), shared.clone());
+    let mut stop_rx = stop.subscribe();
+    let outcome: Result<()> = (|| {
+        loop {
+            if shared.finished.load(Ordering::Acquire) {
+                return Ok(());
+            }
+            let next = rt.block_on(async {
+                tokio::select! {
+                    r = queue.recv() => r,
+                    _ = stop_rx.wait_for(|s| *s) => None,
+                }
+            });
+            let Some(r) = next else { return Ok(()) };
+            if trainer.on_rollout(r, queue.len())? == Progress::BudgetReached {
+                return Ok(());
+            }
+        }
+    })();
+    // No more rollouts are accepted once training stopped; senders see a closed queue.
+    queue.close();
+    let finished = trainer.finish();
+    shared.finished.store(true, Ordering::Release);
+    let _ = stop.send(true);
+    outcome?;
+    finished
+}

@@ -1,0 +1,104 @@
+//! The learner's run state: the counters that checkpoints persist (so a resumed run continues
+//! them exactly) and the live figures `Status` reports.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use serde::{Deserialize, Serialize};
+
+/// Episodes the "final mean return" and the solved rule average over.
+pub const RECENT_EPISODES: usize = 20;
+
+/// Counters of a run, saved in every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct RunState {
+    /// Identifies the run; kept across resumes.
+    pub run_id: String,
+    /// Gradient updates applied.
+    pub updates: u64,
+    /// Transitions trained on.
+    pub env_steps: u64,
+    /// Version of the newest published weights.
+    pub weights_version: u64,
+    /// The next actor id `Join` hands out.
+    pub next_actor_id: u64,
+    /// Completed training episodes.
+    pub episodes: u64,
+    /// Returns of the last [`RECENT_EPISODES`] completed episodes, oldest first.
+    pub recent_returns: VecDeque<f64>,
+    /// When the mean of the recent returns first reached the threshold.
+    pub solved_at_env_steps: Option<u64>,
+    pub solved_at_seconds: Option<f64>,
+    /// Training seconds before the current process started (summed over resumes).
+    pub wall_seconds_before: f64,
+    /// Rollouts accepted into the training queue.
+    pub rollouts_accepted: u64,
+    /// Rollouts the algorithm trained on: the accepted ones less those it dropped when their
+    /// turn came (e.g. `stale` for sync PPO, counted in `rejected`).
+    #[serde(default)]
+    pub rollouts_trained: u64,
+    /// Rejected or dropped rollouts by reason.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+impl RunState {
+    /// Records a completed episode; returns true when this one made the run solved.
+    pub fn record_episode(&mut self, ret: f64, threshold: f64, env_steps: u64, seconds: f64) -> bool {
+        self.episodes += 1;
+        self.recent_returns.push_back(ret);
+        while self.recent_returns.len() > RECENT_EPISODES {
+            self.recent_returns.pop_front();
+        }
+        let newly = self.solved_at_env_steps.is_none()
+            && self.recent_returns.len() == RECENT_EPISODES
+            && self.mean_recent_return() >= threshold;
+        if newly {
+            self.solved_at_env_steps = Some(env_steps);
+            self.solved_at_seconds = Some(seconds);
+        }
+        newly
+    }
+
+    /// Mean of the recent returns (NaN before any episode).
+    pub fn mean_recent_return(&self) -> f64 {
+        if self.recent_returns.is_empty() {
+            f64::NAN
+        } else {
+            self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64
+        }
+    }
+
+    /// Counts a rejected rollout.
+    pub fn reject(&mut self, reason: &str) {
+        *self.rejected.entry(reason.to_string()).or_default() += 1;
+    }
+}
+
+/// Figures that are live only (not checkpointed).
+#[derive(Debug, Clone, Default)]
+pub struct LiveStats {
+    pub sps: f64,
+    pub connected_actors: u32,
+    pub queue_depth: u32,
+    pub lag_sum: f64,
+    pub lag_count: u64,
+    pub lag_max: u64,
+    pub last: crate::algorithm::LearnMetrics,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn solved_needs_twenty_episodes_at_the_threshold() {
+        let mut s = RunState::default();
+        for i in 0..19 {
+            assert!(!s.record_episode(500.0, 475.0, i, 0.0));
+        }
+        assert!(s.record_episode(500.0, 475.0, 19, 1.5));
+        assert_eq!(s.solved_at_env_steps, Some(19));
+        assert!(!s.record_episode(10.0, 475.0, 20, 2.0), "solved only once");
+        assert_eq!(s.recent_returns.len(), RECENT_EPISODES);
+        assert!((s.mean_recent_return() - (19.0 * 500.0 + 10.0) / 20.0).abs() < 1e-9);
+    }
+}

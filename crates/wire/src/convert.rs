@@ -1,0 +1,350 @@
+//! Every conversion between the wire's messages (`pb`) and herd-core's domain types: spaces,
+//! policy architectures of every kind, exploration noise, weights and the rollout an actor
+//! sends. Validation of incoming rollouts lives in [`crate::validate`].
+
+use herd_core::Space;
+use herd_core::noise::ActionNoise;
+use herd_core::policy::{Activation, PolicyArchitecture, PolicySpec, QNetSpec, SquashedGaussianSpec};
+use herd_core::rollout::{Actions, Rollout};
+
+use crate::pb;
+use crate::{Result, WireError};
+
+impl pb::Weights {
+    /// A weights message for `version` with its CRC-32C.
+    pub fn new(version: u64, safetensors: Vec<u8>) -> Self {
+        let crc32c = crc32c::crc32c(&safetensors);
+        Self { version, safetensors, crc32c, exploration_floor: 0.0, run_finished: false }
+    }
+
+    /// Whether the checksum matches the bytes.
+    pub fn checksum_ok(&self) -> bool {
+        crc32c::crc32c(&self.safetensors) == self.crc32c
+    }
+}
+
+impl From<&Space> for pb::Space {
+    fn from(s: &Space) -> Self {
+        let kind = match s {
+            Space::Discrete { n } => pb::space::Kind::Discrete(*n as u32),
+            Space::Box { low, high, shape } => pb::space::Kind::Box(pb::BoxSpace {
+                low: low.clone(),
+                high: high.clone(),
+                shape: shape.iter().map(|&d| d as u32).collect(),
+            }),
+        };
+        pb::Space { kind: Some(kind) }
+    }
+}
+
+impl TryFrom<&pb::Space> for Space {
+    type Error = WireError;
+    fn try_from(s: &pb::Space) -> Result<Self> {
+        match &s.kind {
+            Some(pb::space::Kind::Discrete(n)) if *n > 0 => Ok(Space::Discrete { n: *n as usize }),
+            Some(pb::space::Kind::Discrete(_)) => {
+                Err(WireError::field("space.discrete", "must be at least 1"))
+            }
+            Some(pb::space::Kind::Box(b)) => {
+                let shape: Vec<usize> = b.shape.iter().map(|&d| d as usize).collect();
+                let n: usize = shape.iter().product();
+                if b.low.len() != n || b.high.len() != n {
+                    return Err(WireError::field(
+                        "space.box",
+                        format!("{} low and {} high bounds for shape {shape:?}", b.low.len(), b.high.len()),
+                    ));
+                }
+                Ok(Space::Box { low: b.low.clone(), high: b.high.clone(), shape })
+            }
+            None => Err(WireError::field("space", "missing")),
+        }
+    }
+}
+
+impl From<&PolicySpec> for pb::PolicyArchitecture {
+    fn from(s: &PolicySpec) -> Self {
+        pb::PolicyArchitecture {
+            obs_dim: s.obs_dim as u32,
+            action_space: Some((&s.action_space).into()),
+            hidden: s.hidden.iter().map(|&h| h as u32).collect(),
+            activation: match s.activation {
+                Activation::Tanh => pb::Activation::Tanh as i32,
+                Activation::Relu => pb::Activation::Relu as i32,
+            },
+            shared_torso: s.shared_torso,
+            init_log_std: s.init_log_std,
+            kind: pb::PolicyKind::ActorCritic as i32,
+            dueling: false,
+        }
+    }
+}
+
+impl TryFrom<&pb::PolicyArchitecture> for PolicySpec {
+    type Error = WireError;
+    fn try_from(a: &pb::PolicyArchitecture) -> Result<Self> {
+        let action_space =
+            a.action_space.as_ref().ok_or_else(|| WireError::field("policy.action_space", "missing"))?;
+        let activation = match pb::Activation::try_from(a.activation) {
+            Ok(pb::Activation::Tanh) => Activation::Tanh,
+            Ok(pb::Activation::Relu) => Activation::Relu,
+            _ => return Err(WireError::field("policy.activation", format!("unknown value {}", a.activation))),
+        };
+        Ok(PolicySpec {
+            obs_dim: a.obs_dim as usize,
+            action_space: action_space.try_into()?,
+            hidden: a.hidden.iter().map(|&h| h as usize).collect(),
+            activation,
+            shared_torso: a.shared_torso,
+            init_log_std: a.init_log_std,
+        })
+    }
+}
+
+fn activation_to_wire(a: Activation) -> i32 {
+    match a {
+        Activation::Tanh => pb::Activation::Tanh as i32,
+        Activation::Relu => pb::Activation::Relu as i32,
+    }
+}
+
+fn activation_from_wire(a: i32) -> Result<Activation> {
+    match pb::Activation::try_from(a) {
+        Ok(pb::Activation::Tanh) => Ok(Activation::Tanh),
+        Ok(pb::Activation::Relu) => Ok(Activation::Relu),
+        _ => Err(WireError::field("policy.activation", format!("unknown value {a}"))),
+    }
+}
+
+impl From<&PolicyArchitecture> for pb::PolicyArchitecture {
+    fn from(a: &PolicyArchitecture) -> Self {
+        match a {
+            PolicyArchitecture::ActorCritic(s) => s.into(),
+            PolicyArchitecture::QNetwork(s) => pb::PolicyArchitecture {
+                obs_dim: s.obs_dim as u32,
+                action_space: Some((&Space::Discrete { n: s.n_actions }).into()),
+                hidden: s.hidden.iter().map(|&h| h as u32).collect(),
+                activation: activation_to_wire(s.activation),
+                shared_torso: false,
+                init_log_std: 0.0,
+                kind: pb::PolicyKind::QNetwork as i32,
+                dueling: s.dueling,
+            },
+            PolicyArchitecture::SquashedGaussian(s) => pb::PolicyArchitecture {
+                obs_dim: s.obs_dim as u32,
+                action_space: Some((&a.action_space()).into()),
+                hidden: s.hidden.iter().map(|&h| h as u32).collect(),
+                activation: activation_to_wire(s.activation),
+                shared_torso: false,
+                init_log_std: 0.0,
+                kind: pb::PolicyKind::SquashedGaussian as i32,
+                dueling: false,
+            },
+        }
+    }
+}
+
+impl TryFrom<&pb::PolicyArchitecture> for PolicyArchitecture {
+    type Error = WireError;
+    fn try_from(a: &pb::PolicyArchitecture) -> Result<Self> {
+        match pb::PolicyKind::try_from(a.kind) {
+            Ok(pb::PolicyKind::ActorCritic) => Ok(Self::ActorCritic(a.try_into()?)),
+            Ok(pb::PolicyKind::QNetwork) => {
+                let space: Space = a
+                    .action_space
+                    .as_ref()
+                    .ok_or_else(|| WireError::field("policy.action_space", "missing"))?
+                    .try_into()?;
+                let Space::Discrete { n } = space else {
+                    return Err(WireError::field("policy.action_space", "a Q-network needs a Discrete space"));
+                };
+                Ok(Self::QNetwork(QNetSpec {
+                    obs_dim: a.obs_dim as usize,
+                    n_actions: n,
+                    hidden: a.hidden.iter().map(|&h| h as usize).collect(),
+                    activation: activation_from_wire(a.activation)?,
+                    dueling: a.dueling,
+                }))
+            }
+            Ok(pb::PolicyKind::SquashedGaussian) => {
+                let space: Space = a
+                    .action_space
+                    .as_ref()
+                    .ok_or_else(|| WireError::field("policy.action_space", "missing"))?
+                    .try_into()?;
+                let Space::Box { low, high, .. } = space else {
+                    return Err(WireError::field("policy.action_space", "a squashed Gaussian needs a Box space"));
+                };
+                Ok(Self::SquashedGaussian(SquashedGaussianSpec {
+                    obs_dim: a.obs_dim as usize,
+                    action_low: low,
+                    action_high: high,
+                    hidden: a.hidden.iter().map(|&h| h as usize).collect(),
+                    activation: activation_from_wire(a.activation)?,
+                }))
+            }
+            _ => Err(WireError::field("policy.kind", format!("unknown value {}", a.kind))),
+        }
+    }
+}
+
+impl From<ActionNoise> for pb::ActionNoise {
+    fn from(n: ActionNoise) -> Self {
+        match n {
+            ActionNoise::White => pb::ActionNoise::White,
+            ActionNoise::Pink => pb::ActionNoise::Pink,
+        }
+    }
+}
+
+impl From<pb::ActionNoise> for ActionNoise {
+    fn from(n: pb::ActionNoise) -> Self {
+        match n {
+            pb::ActionNoise::White => ActionNoise::White,
+            pb::ActionNoise::Pink => ActionNoise::Pink,
+        }
+    }
+}
+
+/// Encodes a rollout for the wire (what the actor sends; tests use it to forge bad ones).
+pub fn rollout_to_wire(r: &Rollout, run_id: &str, obs_dim: usize) -> pb::Rollout {
+    let (t, b) = (r.t, r.b);
+    let actions = match &r.actions {
+        Actions::Discrete(a) => pb::Tensor::from_i64(&[t, b], a),
+        Actions::Continuous(a) => pb::Tensor::from_f32(&[t, b, a.len() / (t * b).max(1)], a),
+    };
+    let k = r.truncated_final_obs.len() / obs_dim.max(1);
+    pb::Rollout {
+        run_id: run_id.to_string(),
+        actor_id: r.actor_id,
+        sequence: r.sequence,
+        policy_version: r.policy_version,
+        unroll_length: t as u32,
+        num_envs: b as u32,
+        observations: Some(pb::Tensor::from_f32(&[t + 1, b, obs_dim], &r.obs)),
+        actions: Some(actions),
+        behaviour_log_probs: Some(pb::Tensor::from_f32(&[t, b], &r.behaviour_log_probs)),
+        behaviour_logits: (!r.behaviour_logits.is_empty()).then(|| {
+            let n = r.behaviour_logits.len() / (t * b).max(1);
+            pb::Tensor::from_f32(&[t, b, n], &r.behaviour_logits)
+        }),
+        rewards: Some(pb::Tensor::from_f32(&[t, b], &r.rewards)),
+        terminated: Some(pb::Tensor::from_bool(&[t, b], &r.terminated)),
+        truncated: Some(pb::Tensor::from_bool(&[t, b], &r.truncated)),
+        truncated_final_observations: Some(pb::Tensor::from_f32(&[k, obs_dim], &r.truncated_final_obs)),
+        episodes: r
+            .episodes
+            .iter()
+            .map(|&(ret, len)| pb::Episode { episode_return: ret, length: len })
+            .collect(),
+        actor_state: r.actor_state.clone(),
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tensors_round_trip_and_reject_mismatches() {
+        let t = pb::Tensor::from_f32(&[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let mut out = Vec::new();
+        t.f32_into("obs", &[2, 3], &mut out).unwrap();
+        assert_eq!(out, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let e = t.f32_into("obs", &[3, 2], &mut out).unwrap_err().to_string();
+        assert!(e.contains("obs") && e.contains("[2, 3]"), "{e}");
+        let mut short = t.clone();
+        short.data.pop();
+        assert!(short.f32_into("obs", &[2, 3], &mut out).is_err());
+        let i = pb::Tensor::from_i64(&[2], &[-3, 7]);
+        let mut iv = Vec::new();
+        i.i64_into("a", &[2], &mut iv).unwrap();
+        assert_eq!(iv, vec![-3, 7]);
+        assert!(i.f32_into("a", &[2], &mut out).unwrap_err().to_string().contains("DTYPE_I64"));
+        let mut b = pb::Tensor::from_bool(&[3], &[true, false, true]);
+        let mut bv = Vec::new();
+        b.bool_into("d", &[3], &mut bv).unwrap();
+        assert_eq!(bv, vec![true, false, true]);
+        b.data[1] = 7;
+        assert!(b.bool_into("d", &[3], &mut bv).is_err());
+    }
+
+    #[test]
+    fn spec_round_trips() {
+        for space in [Space::Discrete { n: 3 }, Space::uniform_box(-2.0, 2.0, 1)] {
+            let spec = PolicySpec::new(5, space);
+            let back = PolicySpec::try_from(&pb::PolicyArchitecture::from(&spec)).unwrap();
+            assert_eq!(back, spec);
+        }
+        let w = pb::Weights::new(3, vec![1, 2, 3]);
+        assert!(w.checksum_ok());
+        let mut bad = w.clone();
+        bad.safetensors[0] = 9;
+        assert!(!bad.checksum_ok());
+    }
+
+    #[test]
+    fn every_architecture_round_trips() {
+        let archs = [
+            PolicyArchitecture::ActorCritic(PolicySpec::new(4, Space::Discrete { n: 2 })),
+            PolicyArchitecture::ActorCritic(PolicySpec::new(3, Space::uniform_box(-2.0, 2.0, 1))),
+            PolicyArchitecture::QNetwork(QNetSpec {
+                obs_dim: 6,
+                n_actions: 3,
+                hidden: vec![64, 64],
+                activation: Activation::Relu,
+                dueling: true,
+            }),
+            PolicyArchitecture::SquashedGaussian(SquashedGaussianSpec {
+                obs_dim: 3,
+                action_low: vec![-2.0],
+                action_high: vec![2.0],
+                hidden: vec![256, 256],
+                activation: Activation::Relu,
+            }),
+        ];
+        for a in archs {
+            let wire = pb::PolicyArchitecture::from(&a);
+            assert_eq!(PolicyArchitecture::try_from(&wire).unwrap(), a);
+        }
+        let mut bad = pb::PolicyArchitecture::from(&PolicyArchitecture::ActorCritic(PolicySpec::new(
+            4,
+            Space::Discrete { n: 2 },
+        )));
+        bad.kind = 99;
+        assert!(PolicyArchitecture::try_from(&bad).unwrap_err().to_string().contains("policy.kind"));
+    }
+
+    #[test]
+    fn a_rollout_encodes_every_field_with_its_shape() {
+        let r = Rollout {
+            actor_id: 3,
+            sequence: 9,
+            policy_version: 4,
+            t: 2,
+            b: 1,
+            obs: vec![0.0; 3 * 4],
+            actions: Actions::Discrete(vec![0, 1]),
+            behaviour_log_probs: vec![-0.5, -0.7],
+            behaviour_logits: vec![0.0; 4],
+            rewards: vec![1.0, 1.0],
+            terminated: vec![false, false],
+            truncated: vec![false, true],
+            truncated_final_obs: vec![0.5; 4],
+            episodes: vec![(2.0, 2)],
+            actor_state: Vec::new(),
+        };
+        let w = rollout_to_wire(&r, "run", 4);
+        assert_eq!(w.observations.as_ref().unwrap().shape, vec![3, 1, 4]);
+        assert_eq!(w.behaviour_logits.as_ref().unwrap().shape, vec![2, 1, 2]);
+        assert_eq!(w.truncated_final_observations.as_ref().unwrap().shape, vec![1, 4]);
+        let shape = crate::RolloutShape {
+            run_id: "run".into(),
+            t: 2,
+            b: 1,
+            obs_dim: 4,
+            action_space: Space::Discrete { n: 2 },
+        };
+        assert_eq!(shape.validate(&w).unwrap(), r, "validate inverts rollout_to_wire");
+    }
+}

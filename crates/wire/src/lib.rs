@@ -1,0 +1,34 @@
+//! herd-wire: herd's wire protocol and everything that touches it.
+//!
+//! - [`pb`]: the code generated from `proto/herd/v1/herd.proto`, the single source of truth
+//!   for what crosses the network; [`PROTOCOL_VERSION`].
+//! - [`tensor`]: the `{dtype, shape, bytes}` tensor codec.
+//! - [`convert`]: every proto ↔ domain conversion (spaces, policy architectures of every kind,
+//!   exploration noise, weights, the rollout an actor sends).
+//! - [`validate`]: the learner's boundary, where a wire rollout becomes a validated domain
+//!   [`herd_core::rollout::Rollout`] or is rejected with a precise status.
+//! - [`connect`]: the one client connector (TLS, bearer-token interceptor) that the actor and
+//!   the command-line tools use; [`auth`]: the server's token check; [`signal`]: shutdown on
+//!   SIGTERM/SIGINT; [`logging`]: the binaries' one logging set-up.
+
+#[allow(missing_docs, clippy::all, missing_debug_implementations, unreachable_pub)]
+pub mod pb {
+    tonic::include_proto!("herd.v1");
+}
+
+pub mod auth;
+pub mod connect;
+pub mod convert;
+pub mod logging;
+mod error;
+pub mod signal;
+pub mod tensor;
+pub mod validate;
+
+pub use connect::{Client, ConnectOptions, connect};
+pub use convert::rollout_to_wire;
+pub use error::{Result, WireError};
+pub use validate::{Rejection, RolloutShape};
+
+/// The version of the protocol this build speaks; `Join` refuses any other.
+pub const PROTOCOL_VERSION: u32 = 2;

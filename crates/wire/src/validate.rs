@@ -1,0 +1,177 @@
+//! The learner's boundary: a wire `Rollout` becomes a validated [`Rollout`] here, once, or is
+//! rejected with the precise gRPC status and the reason it is counted under.
+
+use herd_core::Space;
+use herd_core::rollout::{Actions, Rollout};
+
+use crate::pb;
+use tonic::Code;
+
+/// Why a rollout was refused: the status code to answer with, the counter it is counted
+/// under, and a message for the sender.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejection {
+    /// The gRPC status code the sender gets.
+    pub code: Code,
+    /// The counter it is counted under (`malformed`, `non_finite`, …).
+    pub reason: &'static str,
+    /// What was wrong, for the sender and the log.
+    pub message: String,
+}
+
+impl Rejection {
+    fn new(code: Code, reason: &'static str, message: impl Into<String>) -> Self {
+        Self { code, reason, message: message.into() }
+    }
+
+    /// As a gRPC status.
+    pub fn status(&self) -> tonic::Status {
+        tonic::Status::new(self.code, format!("rollout rejected ({}): {}", self.reason, self.message))
+    }
+}
+
+/// What a rollout of this run must look like.
+#[derive(Debug, Clone)]
+pub struct RolloutShape {
+    /// This run's id; a rollout of another run is refused.
+    pub run_id: String,
+    /// Unroll length T.
+    pub t: usize,
+    /// Environments per actor B.
+    pub b: usize,
+    /// Length of one observation.
+    pub obs_dim: usize,
+    /// The action space actions must lie in.
+    pub action_space: Space,
+}
+
+fn malformed(e: crate::WireError) -> Rejection {
+    Rejection::new(Code::InvalidArgument, "malformed", e.to_string())
+}
+
+fn finite(field: &str, v: &[f32]) -> Result<(), Rejection> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Rejection::new(
+            Code::InvalidArgument,
+            "non_finite",
+            format!("{field}: element {i} is not finite ({})", v[i]),
+        )),
+    }
+}
+
+impl RolloutShape {
+    /// Validates a wire rollout against this run's shapes.
+    pub fn validate(&self, r: &pb::Rollout) -> Result<Rollout, Rejection> {
+        if r.run_id != self.run_id {
+            return Err(Rejection::new(
+                Code::FailedPrecondition,
+                "wrong_run_id",
+                format!("run id {:?} is not this run's ({:?}); join again", r.run_id, self.run_id),
+            ));
+        }
+        let (t, b, o) = (r.unroll_length as usize, r.num_envs as usize, self.obs_dim);
+        if t != self.t || b != self.b {
+            return Err(Rejection::new(
+                Code::InvalidArgument,
+                "malformed",
+                format!("T × B is {t} × {b}, this run uses {} × {}", self.t, self.b),
+            ));
+        }
+        let need = |f: &Option<pb::Tensor>, name: &str| -> Result<pb::Tensor, Rejection> {
+            f.clone()
+                .ok_or_else(|| Rejection::new(Code::InvalidArgument, "malformed", format!("{name}: missing")))
+        };
+        let mut obs = Vec::new();
+        need(&r.observations, "observations")?
+            .f32_into("observations", &[t + 1, b, o], &mut obs)
+            .map_err(malformed)?;
+        finite("observations", &obs)?;
+        let actions = match &self.action_space {
+            Space::Discrete { n } => {
+                let mut a = Vec::new();
+                need(&r.actions, "actions")?.i64_into("actions", &[t, b], &mut a).map_err(malformed)?;
+                if let Some(i) = a.iter().position(|&x| !(0..*n as i64).contains(&x)) {
+                    return Err(Rejection::new(
+                        Code::InvalidArgument,
+                        "action_out_of_range",
+                        format!("actions: element {i} is {}, outside Discrete({n})", a[i]),
+                    ));
+                }
+                Actions::Discrete(a)
+            }
+            space @ Space::Box { .. } => {
+                let mut a = Vec::new();
+                need(&r.actions, "actions")?
+                    .f32_into("actions", &[t, b, space.flat_dim()], &mut a)
+                    .map_err(malformed)?;
+                finite("actions", &a)?;
+                Actions::Continuous(a)
+            }
+        };
+        let mut logp = Vec::new();
+        need(&r.behaviour_log_probs, "behaviour_log_probs")?
+            .f32_into("behaviour_log_probs", &[t, b], &mut logp)
+            .map_err(malformed)?;
+        finite("behaviour_log_probs", &logp)?;
+        let mut logits = Vec::new();
+        if let (Some(l), Space::Discrete { n }) = (&r.behaviour_logits, &self.action_space) {
+            l.f32_into("behaviour_logits", &[t, b, *n], &mut logits).map_err(malformed)?;
+            finite("behaviour_logits", &logits)?;
+        }
+        let mut rewards = Vec::new();
+        need(&r.rewards, "rewards")?.f32_into("rewards", &[t, b], &mut rewards).map_err(malformed)?;
+        finite("rewards", &rewards)?;
+        let (mut terminated, mut truncated) = (Vec::new(), Vec::new());
+        need(&r.terminated, "terminated")?
+            .bool_into("terminated", &[t, b], &mut terminated)
+            .map_err(malformed)?;
+        need(&r.truncated, "truncated")?
+            .bool_into("truncated", &[t, b], &mut truncated)
+            .map_err(malformed)?;
+        let k = terminated.iter().zip(&truncated).filter(|&(&te, &tr)| tr && !te).count();
+        let mut final_obs = Vec::new();
+        match &r.truncated_final_observations {
+            Some(f) => {
+                f.f32_into("truncated_final_observations", &[k, o], &mut final_obs).map_err(malformed)?
+            }
+            None if k == 0 => {}
+            None => {
+                return Err(Rejection::new(
+                    Code::InvalidArgument,
+                    "malformed",
+                    format!("truncated_final_observations: missing, {k} truncated steps need them"),
+                ));
+            }
+        }
+        finite("truncated_final_observations", &final_obs)?;
+        let mut episodes = Vec::with_capacity(r.episodes.len());
+        for (i, e) in r.episodes.iter().enumerate() {
+            if !e.episode_return.is_finite() || e.length == 0 {
+                return Err(Rejection::new(
+                    Code::InvalidArgument,
+                    "malformed",
+                    format!("episodes[{i}]: return {} over {} steps", e.episode_return, e.length),
+                ));
+            }
+            episodes.push((e.episode_return, e.length));
+        }
+        Ok(Rollout {
+            actor_id: r.actor_id,
+            sequence: r.sequence,
+            policy_version: r.policy_version,
+            t,
+            b,
+            obs,
+            actions,
+            behaviour_log_probs: logp,
+            behaviour_logits: logits,
+            rewards,
+            terminated,
+            truncated,
+            truncated_final_obs: final_obs,
+            episodes,
+            actor_state: r.actor_state.clone(),
+        })
+    }
+}
