@@ -7,7 +7,7 @@ mod common;
 use common::*;
 use std::time::Duration;
 
-use herd_core::rollout::{Actions, Rollout};
+use herd_core::rollout::{Rollout, RolloutActions};
 use herd_wire::rollout_to_wire as to_wire;
 use herd_wire::{PROTOCOL_VERSION, pb};
 use tonic::Code;
@@ -47,7 +47,7 @@ fn good(run_id: &str, version: u64) -> pb::Rollout {
         t,
         b,
         obs: vec![0.01; (t + 1) * b * o],
-        actions: Actions::Discrete(vec![1; t * b]),
+        actions: RolloutActions::Discrete(vec![1; t * b]),
         behaviour_log_probs: vec![-0.69; t * b],
         behaviour_logits: vec![0.0; t * b * 2],
         rewards: vec![1.0; t * b],

@@ -21,7 +21,8 @@ fn killed_learner_resumes_from_its_checkpoint() {
     let _a = start_actor(&url, &[]);
     let _b = start_actor(&url, &[]);
     wait_for(Duration::from_secs(60), "training and a checkpoint", || {
-        status(&rt, &mut c).env_steps > 30_000 && herd_learner::trainer::checkpoint::list(&run).unwrap().len() >= 2
+        status(&rt, &mut c).env_steps > 30_000
+            && herd_learner::trainer::checkpoint::list(&run).unwrap().len() >= 2
     });
     let run_id = status(&rt, &mut c).run_id;
     learner.0.kill().unwrap();

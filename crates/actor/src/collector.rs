@@ -10,8 +10,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use herd_core::env::GymEnv;
 use herd_core::env::vec_env::{Actions, VecEnv, VecEnvSnapshot};
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
-use herd_core::policy::{ActBatch, Behaviour, random_actions};
-use herd_core::rollout::{Actions as RolloutActions, Rollout};
+use herd_core::policy::{ActBatch, Behaviour, Exploration, random_actions};
+use herd_core::rollout::{Rollout, RolloutActions};
 use herd_core::{HerdRng, Space};
 use herd_wire::{pb, rollout_to_wire};
 use rand::SeedableRng;
@@ -170,7 +170,7 @@ pub(crate) fn stepping_loop(
                 random_actions(&space, b, &mut rng, noise, &mut act)?;
                 random_steps_left -= 1;
             } else {
-                policy.act(venv.obs(), epsilon, &mut rng, false, noise, &mut act)?;
+                policy.act(venv.obs(), &Exploration::Explore { epsilon, noise }, &mut rng, &mut act)?;
             }
             r.behaviour_log_probs.extend_from_slice(&act.log_probs);
             if matches!(policy, Behaviour::ActorCritic(_)) && !continuous {

@@ -124,4 +124,3 @@ async fn actor_main(opts: ActorOptions) -> Result<()> {
         }
     }
 }
-

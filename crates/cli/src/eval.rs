@@ -7,7 +7,7 @@ use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use herd_core::Env;
 use herd_core::env::vec_env::{Actions, VecEnv};
-use herd_core::policy::{ActBatch, Behaviour};
+use herd_core::policy::{ActBatch, Behaviour, Exploration};
 use herd_learner::config::TrainConfig;
 use herd_learner::trainer::checkpoint;
 use rand::SeedableRng;
@@ -66,7 +66,7 @@ pub fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) ->
     let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
     let limit = herd_core::make(env_id, 0)?.max_episode_steps().unwrap_or(10_000) as usize + 1;
     for _ in 0..limit {
-        policy.act(venv.obs(), 0.0, &mut rng, true, None, &mut act)?;
+        policy.act(venv.obs(), &Exploration::Greedy, &mut rng, &mut act)?;
         if continuous {
             venv.step(Actions::Continuous(&act.continuous))?;
         } else {
@@ -81,4 +81,3 @@ pub fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) ->
     }
     Ok(done.into_iter().flatten().collect())
 }
-

@@ -89,8 +89,7 @@ fn main() -> Result<()> {
         Command::Status(a) => status::status_main(a)?,
         Command::Health(a) => std::process::exit(health_main(&a)),
         Command::Bench { suite, json, repeat_seconds, repeats, seeds, presets } => {
-            let learning =
-                bench::learning::LearningOptions { seeds, presets, ..Default::default() };
+            let learning = bench::learning::LearningOptions { seeds, presets, ..Default::default() };
             let opts = BenchOptions { repeat_seconds, repeats, json, learning };
             let suites: &[&str] =
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };

@@ -20,7 +20,11 @@ pub struct StatusArgs {
 /// Prints a running learner's `Status`.
 pub fn status_main(args: StatusArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let opts = ConnectOptions { url: args.url.clone(), token: std::env::var(&args.token_env).ok(), ..Default::default() };
+    let opts = ConnectOptions {
+        url: args.url.clone(),
+        token: std::env::var(&args.token_env).ok(),
+        ..Default::default()
+    };
     let s = rt.block_on(async {
         let mut client = herd_wire::connect(&opts).await?;
         Ok::<_, anyhow::Error>(client.status(pb::StatusRequest {}).await?.into_inner())

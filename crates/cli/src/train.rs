@@ -66,7 +66,8 @@ pub fn train_main(args: TrainArgs) -> Result<Summary> {
     }
     let learner_log = std::fs::File::create(logs.join("learner.log"))?;
     let mut children = Children::default();
-    let learner = children.spawn(learner_cmd.stdout(Stdio::piped()).stderr(learner_log), false, "the learner")?;
+    let learner =
+        children.spawn(learner_cmd.stdout(Stdio::piped()).stderr(learner_log), false, "the learner")?;
     let stdout = learner.stdout.take().ok_or_else(|| anyhow!("no learner stdout"))?;
     let mut line = String::new();
     BufReader::new(stdout).read_line(&mut line)?;
@@ -102,7 +103,9 @@ pub fn train_main(args: TrainArgs) -> Result<Summary> {
             break;
         }
         if client.is_none() {
-            client = rt.block_on(herd_wire::connect(&ConnectOptions { url: url.clone(), ..Default::default() })).ok();
+            client = rt
+                .block_on(herd_wire::connect(&ConnectOptions { url: url.clone(), ..Default::default() }))
+                .ok();
         }
         if let Some(c) = client.as_mut()
             && let Ok(s) = rt.block_on(c.status(pb::StatusRequest {}))
@@ -146,4 +149,3 @@ pub fn train_main(args: TrainArgs) -> Result<Summary> {
     );
     Ok(summary)
 }
-

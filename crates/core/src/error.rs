@@ -40,7 +40,9 @@ pub enum HerdError {
 
     /// The gradients of a loss are NaN or infinite (finite but extreme inputs can overflow
     /// them); the optimiser skipped the update and left the parameters as they were.
-    #[error("{op}: the gradient norm is {grad_norm}: the loss produced NaN or infinite gradients; the update was skipped")]
+    #[error(
+        "{op}: the gradient norm is {grad_norm}: the loss produced NaN or infinite gradients; the update was skipped"
+    )]
     NonFiniteGradients { op: &'static str, grad_norm: f64 },
 
     /// A saved policy, optimiser or normaliser that does not match what loads it.

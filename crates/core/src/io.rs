@@ -30,4 +30,3 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 pub fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|source| HerdError::Io { path: path.display().to_string(), source })
 }
-

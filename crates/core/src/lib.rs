@@ -22,20 +22,20 @@ pub mod rng;
 pub mod rollout;
 pub mod spaces;
 
+pub use advantage::gae::{GaeInput, GaeOutput, GaeParams, gae};
+pub use advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep};
+pub use advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
+pub use env::vec_env::{Actions, EpisodeRecord, VecEnv, VecEnvSnapshot};
 pub use env::{Action, Env, EnvSpec, StepOutcome, make};
 pub use error::{HerdError, Result};
-pub use advantage::gae::{GaeInput, GaeOutput, GaeParams, gae};
+pub use loss::ppo::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};
 pub use normalizer::{RewardNormalizer, RunningMeanStd};
-pub use advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep};
 pub use optim::{LrSchedule, Optimizer, OptimizerKind};
 pub use policy::{ActBatch, ActorCritic, PolicySpec, QNetSpec, QNetwork};
-pub use loss::ppo::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};
+pub use replay::sum_tree::SumTree;
 pub use replay::{
     ActionColumn, ActionLayout, Prioritization, ReplayBuffer, ReplayConfig, SampleBatch, TransitionsRef,
     beta_at,
 };
 pub use rng::HerdRng;
 pub use spaces::Space;
-pub use replay::sum_tree::SumTree;
-pub use env::vec_env::{Actions, EpisodeRecord, VecEnv, VecEnvSnapshot};
-pub use advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};

@@ -10,10 +10,10 @@ use candle_core::{DType, Device, Tensor};
 use herd_core::HerdError;
 use herd_core::advantage::gae::{GaeInput, GaeOutput, GaeParams, gae, gae_alloc};
 use herd_core::advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep, nstep_alloc};
-use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::advantage::vtrace::{
     AdvFloat, PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace, vtrace_alloc,
 };
+use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use proptest::collection::vec;
 use proptest::prelude::*;
 

@@ -2,8 +2,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use herd_core::env::{Action, Env, make};
 use herd_core::env::vec_env::{Actions, VecEnv};
+use herd_core::env::{Action, Env, make};
 use rand::{Rng, SeedableRng};
 
 fn random_actions(rng: &mut impl Rng, n: usize, k: i64) -> Vec<i64> {

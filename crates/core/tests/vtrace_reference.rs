@@ -11,7 +11,9 @@
 
 mod common;
 
-use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace, vtrace_alloc};
+use herd_core::advantage::vtrace::{
+    PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace, vtrace_alloc,
+};
 use serde_json::Value;
 
 /// Tolerances for the float32 run against the float64 reference: f32 rounding over up to 50

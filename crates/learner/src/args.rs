@@ -50,4 +50,3 @@ pub fn learner_main(args: LearnerArgs) -> Result<()> {
     );
     Ok(())
 }
-

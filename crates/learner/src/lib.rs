@@ -22,5 +22,3 @@ pub mod run;
 pub mod server;
 pub mod telemetry;
 pub mod trainer;
-#[cfg(test)]
-mod test_support;

@@ -13,10 +13,10 @@ use herd_wire::{RolloutShape, pb};
 use tokio::sync::{mpsc, watch};
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 
-pub use crate::trainer::Summary;
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result, io_err};
 use crate::server::{JoinTemplate, LearnerService};
+pub use crate::trainer::Summary;
 use crate::trainer::checkpoint;
 use crate::trainer::state::RunState;
 use crate::trainer::{self, Publisher, Shared, Trainer};
@@ -181,7 +181,8 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         tracing::info!(addr = %l.local_addr().map(|a| a.to_string()).unwrap_or_default(), "Prometheus metrics on /metrics");
         let reg = prom.clone();
         tokio::spawn(async move {
-            if let Err(e) = crate::telemetry::prometheus::serve_metrics(l, reg, std::future::pending()).await {
+            if let Err(e) = crate::telemetry::prometheus::serve_metrics(l, reg, std::future::pending()).await
+            {
                 tracing::warn!("metrics endpoint stopped: {e}");
             }
         });
@@ -237,4 +238,3 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     served.map_err(|e| LearnerError::Transport(e.to_string()))?;
     Ok(summary)
 }
-

@@ -68,7 +68,8 @@ pub async fn channel(opts: &ConnectOptions) -> Result<Channel> {
         ep = ep.http2_keep_alive_interval(interval).keep_alive_timeout(timeout).keep_alive_while_idle(true);
     }
     if let Some(ca) = &opts.tls_ca {
-        let pem = std::fs::read(ca).map_err(|source| WireError::Io { path: ca.display().to_string(), source })?;
+        let pem =
+            std::fs::read(ca).map_err(|source| WireError::Io { path: ca.display().to_string(), source })?;
         let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem));
         if let Some(d) = &opts.tls_domain {
             tls = tls.domain_name(d.clone());

@@ -5,7 +5,7 @@
 use herd_core::Space;
 use herd_core::noise::ActionNoise;
 use herd_core::policy::{Activation, PolicyArchitecture, PolicySpec, QNetSpec, SquashedGaussianSpec};
-use herd_core::rollout::{Actions, Rollout};
+use herd_core::rollout::{Rollout, RolloutActions};
 
 use crate::pb;
 use crate::{Result, WireError};
@@ -87,7 +87,9 @@ impl TryFrom<&pb::PolicyArchitecture> for PolicySpec {
         let activation = match pb::Activation::try_from(a.activation) {
             Ok(pb::Activation::Tanh) => Activation::Tanh,
             Ok(pb::Activation::Relu) => Activation::Relu,
-            _ => return Err(WireError::field("policy.activation", format!("unknown value {}", a.activation))),
+            _ => {
+                return Err(WireError::field("policy.activation", format!("unknown value {}", a.activation)));
+            }
         };
         Ok(PolicySpec {
             obs_dim: a.obs_dim as usize,
@@ -155,7 +157,10 @@ impl TryFrom<&pb::PolicyArchitecture> for PolicyArchitecture {
                     .ok_or_else(|| WireError::field("policy.action_space", "missing"))?
                     .try_into()?;
                 let Space::Discrete { n } = space else {
-                    return Err(WireError::field("policy.action_space", "a Q-network needs a Discrete space"));
+                    return Err(WireError::field(
+                        "policy.action_space",
+                        "a Q-network needs a Discrete space",
+                    ));
                 };
                 Ok(Self::QNetwork(QNetSpec {
                     obs_dim: a.obs_dim as usize,
@@ -172,7 +177,10 @@ impl TryFrom<&pb::PolicyArchitecture> for PolicyArchitecture {
                     .ok_or_else(|| WireError::field("policy.action_space", "missing"))?
                     .try_into()?;
                 let Space::Box { low, high, .. } = space else {
-                    return Err(WireError::field("policy.action_space", "a squashed Gaussian needs a Box space"));
+                    return Err(WireError::field(
+                        "policy.action_space",
+                        "a squashed Gaussian needs a Box space",
+                    ));
                 };
                 Ok(Self::SquashedGaussian(SquashedGaussianSpec {
                     obs_dim: a.obs_dim as usize,
@@ -209,8 +217,8 @@ impl From<pb::ActionNoise> for ActionNoise {
 pub fn rollout_to_wire(r: &Rollout, run_id: &str, obs_dim: usize) -> pb::Rollout {
     let (t, b) = (r.t, r.b);
     let actions = match &r.actions {
-        Actions::Discrete(a) => pb::Tensor::from_i64(&[t, b], a),
-        Actions::Continuous(a) => pb::Tensor::from_f32(&[t, b, a.len() / (t * b).max(1)], a),
+        RolloutActions::Discrete(a) => pb::Tensor::from_i64(&[t, b], a),
+        RolloutActions::Continuous(a) => pb::Tensor::from_f32(&[t, b, a.len() / (t * b).max(1)], a),
     };
     let k = r.truncated_final_obs.len() / obs_dim.max(1);
     pb::Rollout {
@@ -324,7 +332,7 @@ mod tests {
             t: 2,
             b: 1,
             obs: vec![0.0; 3 * 4],
-            actions: Actions::Discrete(vec![0, 1]),
+            actions: RolloutActions::Discrete(vec![0, 1]),
             behaviour_log_probs: vec![-0.5, -0.7],
             behaviour_logits: vec![0.0; 4],
             rewards: vec![1.0, 1.0],

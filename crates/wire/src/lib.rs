@@ -19,8 +19,8 @@ pub mod pb {
 pub mod auth;
 pub mod connect;
 pub mod convert;
-pub mod logging;
 mod error;
+pub mod logging;
 pub mod signal;
 pub mod tensor;
 pub mod validate;

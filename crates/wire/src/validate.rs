@@ -2,7 +2,7 @@
 //! rejected with the precise gRPC status and the reason it is counted under.
 
 use herd_core::Space;
-use herd_core::rollout::{Actions, Rollout};
+use herd_core::rollout::{Rollout, RolloutActions};
 
 use crate::pb;
 use tonic::Code;
@@ -98,7 +98,7 @@ impl RolloutShape {
                         format!("actions: element {i} is {}, outside Discrete({n})", a[i]),
                     ));
                 }
-                Actions::Discrete(a)
+                RolloutActions::Discrete(a)
             }
             space @ Space::Box { .. } => {
                 let mut a = Vec::new();
@@ -106,7 +106,7 @@ impl RolloutShape {
                     .f32_into("actions", &[t, b, space.flat_dim()], &mut a)
                     .map_err(malformed)?;
                 finite("actions", &a)?;
-                Actions::Continuous(a)
+                RolloutActions::Continuous(a)
             }
         };
         let mut logp = Vec::new();

@@ -23,9 +23,9 @@ use anyhow::{Context, Result, bail};
 use herd_learner::run::Summary;
 use serde_json::json;
 
-pub use super::stats::{BootstrapParams, iqm, median, stratified_bootstrap_ci};
 #[cfg(test)]
 use super::stats::quantile_sorted;
+pub use super::stats::{BootstrapParams, iqm, median, stratified_bootstrap_ci};
 use crate::child::{Children, InterruptGuard};
 
 /// What to run.

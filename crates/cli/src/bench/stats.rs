@@ -84,4 +84,3 @@ pub fn stratified_bootstrap_ci(
     let alpha = (1.0 - params.confidence) / 2.0;
     Some((quantile_sorted(&stats, alpha), quantile_sorted(&stats, 1.0 - alpha)))
 }
-

@@ -17,8 +17,8 @@
 //! future (every environment's physics, step counter and random generator, the running episode
 //! returns, the current observations), so a deterministic run can resume exactly.
 
-use crate::env::{Action, Env, GymEnv, make};
 use crate::env::fork_join::ForkJoin;
+use crate::env::{Action, Env, GymEnv, make};
 use crate::{HerdError, Result, Space};
 
 /// Fewer environments than this per thread are all stepped on the calling thread: below it,

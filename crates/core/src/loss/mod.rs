@@ -8,4 +8,7 @@ pub mod sac;
 
 pub use dqn::{DqnTargetInput, DqnTargetParams, Huber, double_dqn_targets};
 pub use ppo::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};
-pub use sac::{SacTargetInput, SacTargetParams, TemperatureLoss, default_target_entropy, sac_q_targets, sac_temperature_loss};
+pub use sac::{
+    SacTargetInput, SacTargetParams, TemperatureLoss, default_target_entropy, sac_q_targets,
+    sac_temperature_loss,
+};

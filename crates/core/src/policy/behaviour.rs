@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 
 use super::squashed_gaussian::SquashedGaussianActor;
-use super::{ActBatch, ActorCritic, QNetwork, with_f32_slice};
+use super::{ActBatch, ActorCritic, Exploration, QNetwork, with_f32_slice};
 use crate::policy::params::decode;
 use crate::{HerdError, Result, Space};
 
@@ -71,26 +71,27 @@ impl Behaviour {
         }
     }
 
-    /// Chooses actions for a row-major `[B × obs_dim]` batch with one batched forward pass.
-    /// `epsilon` is the ε of an ε-greedy Q-network (ignored by the others). Fills
-    /// `out.discrete` or `out.continuous`, `out.log_probs` (log μ(a|x) of the chosen actions,
-    /// for ε-greedy log(ε/n + (1 − ε)·[a greedy])) and, for discrete policies, `out.head`
-    /// (logits or Q-values). `noise`, when given, is the row-major `[B × A]` ε of a squashed
-    /// Gaussian (pink noise); the other policies ignore it.
+    /// Chooses actions for a row-major `[B × obs_dim]` batch with one batched forward pass,
+    /// exploring as `exploration` says (each policy kind its own way: see [`Exploration`]).
+    /// Fills `out.discrete` or `out.continuous`, `out.log_probs` (log μ(a|x) of the chosen
+    /// actions, for ε-greedy log(ε/n + (1 − ε)·[a greedy])) and, for discrete policies,
+    /// `out.head` (logits or Q-values).
     pub fn act<R: Rng + ?Sized>(
         &self,
         obs: &[f32],
-        epsilon: f64,
+        exploration: &Exploration<'_>,
         rng: &mut R,
-        deterministic: bool,
-        noise: Option<&[f64]>,
         out: &mut ActBatch,
     ) -> Result<()> {
+        let (greedy, epsilon, noise) = match *exploration {
+            Exploration::Greedy => (true, 0.0, None),
+            Exploration::Explore { epsilon, noise } => (false, epsilon, noise),
+        };
         match self {
-            Self::ActorCritic(p) => p.act(obs, rng, deterministic, out),
+            Self::ActorCritic(p) => p.act(obs, rng, greedy, out),
             Self::SquashedGaussian(a) => match noise {
-                Some(eps) if !deterministic => a.act_with_noise(obs, eps, out),
-                _ => a.act(obs, rng, deterministic, out),
+                Some(eps) if !greedy => a.act_with_noise(obs, eps, out),
+                _ => a.act(obs, rng, greedy, out),
             },
             Self::QNetwork(q) => {
                 let d = q.spec().obs_dim;
@@ -102,7 +103,7 @@ impl Behaviour {
                 }
                 let b = obs.len() / d;
                 let n = q.spec().n_actions;
-                let eps = if deterministic { 0.0 } else { epsilon.clamp(0.0, 1.0) };
+                let eps = if greedy { 0.0 } else { epsilon.clamp(0.0, 1.0) };
                 let qv = q.forward(&Tensor::from_slice(obs, (b, d), &Device::Cpu)?)?;
                 out.head.clear();
                 with_f32_slice(&qv, |v| out.head.extend_from_slice(v))?;
@@ -206,7 +207,7 @@ mod tests {
         let obs: Vec<f32> = (0..3 * 64).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut rng = crate::HerdRng::seed_from_u64(3);
         let mut out = ActBatch::default();
-        beh.act(&obs, 0.2, &mut rng, false, None, &mut out).unwrap();
+        beh.act(&obs, &Exploration::Explore { epsilon: 0.2, noise: None }, &mut rng, &mut out).unwrap();
         assert_eq!(out.discrete.len(), 64);
         for (row, (&a, &lp)) in out.head.chunks_exact(4).zip(out.discrete.iter().zip(&out.log_probs)) {
             let greedy = row.iter().enumerate().fold(0, |b, (i, &x)| if x > row[b] { i } else { b });
@@ -214,7 +215,7 @@ mod tests {
             assert!((lp - (p as f32).ln()).abs() < 1e-6);
         }
         // ε = 0: always greedy, log-prob 0.
-        beh.act(&obs, 0.0, &mut rng, false, None, &mut out).unwrap();
+        beh.act(&obs, &Exploration::SAMPLE, &mut rng, &mut out).unwrap();
         assert!(out.log_probs.iter().all(|&l| l == 0.0));
     }
 
@@ -243,15 +244,25 @@ mod tests {
         let obs: Vec<f32> = (0..3 * 4).map(|i| (i as f32 * 0.61).cos()).collect();
         let mut rng = crate::HerdRng::seed_from_u64(2);
         let (mut zero, mut mean) = (ActBatch::default(), ActBatch::default());
-        beh.act(&obs, 0.0, &mut rng, false, Some(&[0.0; 8]), &mut zero).unwrap();
-        beh.act(&obs, 0.0, &mut rng, true, None, &mut mean).unwrap();
+        beh.act(&obs, &Exploration::Explore { epsilon: 0.0, noise: Some(&[0.0; 8]) }, &mut rng, &mut zero)
+            .unwrap();
+        beh.act(&obs, &Exploration::Greedy, &mut rng, &mut mean).unwrap();
         // ε = 0 is the deterministic (mean) action.
         assert_eq!(zero.continuous, mean.continuous);
         let mut big = ActBatch::default();
-        beh.act(&obs, 0.0, &mut rng, false, Some(&[30.0, -30.0].repeat(4)), &mut big).unwrap();
+        beh.act(
+            &obs,
+            &Exploration::Explore { epsilon: 0.0, noise: Some(&[30.0, -30.0].repeat(4)) },
+            &mut rng,
+            &mut big,
+        )
+        .unwrap();
         for a in big.continuous.chunks_exact(2) {
             assert!((a[0] - 2.0).abs() < 1e-3 && a[1].abs() < 1e-3, "{a:?}");
         }
-        assert!(beh.act(&obs, 0.0, &mut rng, false, Some(&[0.0; 3]), &mut big).is_err());
+        assert!(
+            beh.act(&obs, &Exploration::Explore { epsilon: 0.0, noise: Some(&[0.0; 3]) }, &mut rng, &mut big)
+                .is_err()
+        );
     }
 }

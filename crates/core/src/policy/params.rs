@@ -12,8 +12,8 @@ use candle_core::safetensors::Load;
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use crate::{HerdError, Result};
 pub use crate::io::{read_file, write_atomic};
+use crate::{HerdError, Result};
 
 /// The metadata key of herd's files.
 const META_KEY: &str = "herd";

@@ -34,8 +34,8 @@ mod types;
 
 use rand::Rng;
 
-use crate::replay::sum_tree::SumTree;
 use crate::env::vec_env::Actions;
+use crate::replay::sum_tree::SumTree;
 use crate::{HerdError, Result};
 
 pub use types::{

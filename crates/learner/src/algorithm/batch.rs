@@ -1,7 +1,7 @@
 //! Rollouts concatenated along the environment axis into one time-major batch: row (s, j) is
 //! step s of environment j of the whole batch, the layout V-trace and GAE take.
 
-use herd_core::rollout::{Actions, Rollout};
+use herd_core::rollout::{Rollout, RolloutActions};
 
 use crate::error::{LearnerError, Result};
 
@@ -62,8 +62,8 @@ impl Batch {
                 out.terminated.extend_from_slice(&r.terminated[row.clone()]);
                 out.truncated.extend_from_slice(&r.truncated[row.clone()]);
                 match &r.actions {
-                    Actions::Discrete(a) => out.discrete.extend_from_slice(&a[row.clone()]),
-                    Actions::Continuous(a) => {
+                    RolloutActions::Discrete(a) => out.discrete.extend_from_slice(&a[row.clone()]),
+                    RolloutActions::Continuous(a) => {
                         let d = a.len() / (r.t * r.b).max(1);
                         out.continuous.extend_from_slice(&a[s * r.b * d..(s + 1) * r.b * d]);
                     }

@@ -17,4 +17,3 @@ pub fn build(cfg: &TrainConfig) -> Result<Box<dyn Algorithm>> {
         Algo::Sac => super::sac::SacLearner::boxed(cfg)?,
     })
 }
-

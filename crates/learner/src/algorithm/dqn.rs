@@ -20,20 +20,20 @@ use herd_core::HerdRng;
 use herd_core::advantage::nstep::NStepParams;
 use herd_core::loss::{DqnTargetInput, DqnTargetParams, double_dqn_targets};
 use herd_core::optim::{Optimizer, OptimizerKind};
+use herd_core::policy::PolicyArchitecture;
 use herd_core::policy::{Activation, QNetSpec, QNetwork, with_f32_slice};
 use herd_core::replay::{ActionLayout, Prioritization, ReplayBuffer, SampleBatch, beta_at};
-use herd_core::policy::PolicyArchitecture;
 use herd_core::rollout::Rollout;
 use herd_core::{Env, Space};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+use super::files::{OPTIMIZER_FILE, POLICY_FILE};
 use super::files::{file, from_json, json_bytes};
+use super::off_policy::{FeedScratch, ReplaySchedule, push_rollout, run_due};
 use super::{ActorHints, Algorithm, ApeX, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{DqnConfig, ReplayConfig, TrainConfig};
 use crate::error::{LearnerError, Result};
-use super::files::{OPTIMIZER_FILE, POLICY_FILE};
-use super::off_policy::{FeedScratch, ReplaySchedule, push_rollout, run_due};
 
 const TARGET_FILE: &str = "target.safetensors";
 const REPLAY_FILE: &str = "replay.safetensors";
@@ -160,8 +160,10 @@ impl DqnLearner {
             &DqnTargetParams { double: self.cfg.double },
             &mut self.targets,
         )?;
-        let actions =
-            s.actions.as_discrete().ok_or_else(|| LearnerError::Replay("dqn: continuous actions in the replay buffer".into()))?;
+        let actions = s
+            .actions
+            .as_discrete()
+            .ok_or_else(|| LearnerError::Replay("dqn: continuous actions in the replay buffer".into()))?;
         let a = Tensor::from_slice(actions, (bsz, 1), &dev)?;
         let q = self.online.forward(&Tensor::from_slice(&s.obs, (bsz, o), &dev)?)?;
         let q_sa = q.gather(&a, 1)?.squeeze(1)?;
@@ -220,7 +222,11 @@ impl Algorithm for DqnLearner {
     fn actor_hints(&self, progress: f64) -> ActorHints {
         let f = self.cfg.exploration_fraction;
         ActorHints {
-            ape_x: Some(ApeX { epsilon: self.cfg.epsilon, alpha: self.cfg.epsilon_alpha, actors: self.actors }),
+            ape_x: Some(ApeX {
+                epsilon: self.cfg.epsilon,
+                alpha: self.cfg.epsilon_alpha,
+                actors: self.actors,
+            }),
             exploration_floor: if f <= 0.0 { 0.0 } else { (1.0 - progress / f).max(0.0) },
             learning_starts: self.replay_cfg.learning_starts,
             ..ActorHints::default()
@@ -293,7 +299,7 @@ mod tests {
         let mut total = 0;
         let mut losses = Vec::new();
         for round in 0..8 {
-            let r = crate::test_support::random_rollout(&mut venv, 16, &mut rng, round);
+            let r = herd_core::rollout::random_rollout(&mut venv, 16, &mut rng, round).unwrap();
             d.offer(r, age).unwrap();
             if let Some(t) = d.train(0.0).unwrap() {
                 total += t.updates;

@@ -27,8 +27,6 @@ pub fn json_bytes<T: serde::Serialize>(v: &T, what: &str) -> Result<Vec<u8>> {
 
 /// Reads JSON written by [`json_bytes`].
 pub fn from_json<T: serde::de::DeserializeOwned>(b: &[u8], source: &str) -> Result<T> {
-    serde_json::from_slice(b).map_err(|e| LearnerError::Checkpoint {
-        path: source.to_string(),
-        detail: e.to_string(),
-    })
+    serde_json::from_slice(b)
+        .map_err(|e| LearnerError::Checkpoint { path: source.to_string(), detail: e.to_string() })
 }

@@ -17,11 +17,11 @@
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
+use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
+use herd_core::policy::PolicyArchitecture;
 use herd_core::policy::{ActorCritic, PolicySpec, with_f32_slice};
 use herd_core::rollout::Rollout;
-use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
-use herd_core::policy::PolicyArchitecture;
 
 use super::batch::Batch;
 use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};

@@ -7,9 +7,9 @@
 //! shorter-horizon for those steps.
 
 use herd_core::advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep};
-use herd_core::replay::{ReplayBuffer, TransitionsRef};
-use herd_core::rollout::{Actions as RolloutActions, Rollout};
 use herd_core::env::vec_env::Actions;
+use herd_core::replay::{ReplayBuffer, TransitionsRef};
+use herd_core::rollout::{Rollout, RolloutActions};
 use serde::{Deserialize, Serialize};
 
 use super::{LearnMetrics, Trained};

@@ -56,4 +56,3 @@ pub fn load_actor_critic(
     )?;
     Ok(())
 }
-

@@ -28,22 +28,22 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use herd_core::HerdRng;
 use herd_core::advantage::gae::{GaeInput, GaeOutput, GaeParams, gae};
+use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
+use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::normalizer::{NORM_EPS, RunningMeanStd};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
-use herd_core::policy::{ActorCritic, with_f32_slice};
-use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::policy::PolicyArchitecture;
+use herd_core::policy::{ActorCritic, with_f32_slice};
 use herd_core::rollout::Rollout;
-use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::files::{file, from_json, json_bytes};
-use super::{ActorHints, Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use super::batch::Batch;
+use super::files::{file, from_json, json_bytes};
+use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};
+use super::{ActorHints, Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{PpoConfig, PpoMode, ScheduleName, TrainConfig};
 use crate::error::Result;
-use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};
 
 const STATE_FILE: &str = "ppo_state.json";
 /// Scaled rewards are clipped to ±this (Gymnasium's `NormalizeReward` default).
@@ -375,7 +375,7 @@ impl Algorithm for PpoLearner {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use herd_core::rollout::Actions;
+    use herd_core::rollout::RolloutActions;
 
     fn config(extra: &str) -> TrainConfig {
         let text = format!(
@@ -394,7 +394,7 @@ mod tests {
             t,
             b,
             obs: (0..(t + 1) * b * o).map(|_| rng.random_range(-0.1..0.1)).collect(),
-            actions: Actions::Discrete((0..t * b).map(|_| rng.random_range(0..2)).collect()),
+            actions: RolloutActions::Discrete((0..t * b).map(|_| rng.random_range(0..2)).collect()),
             behaviour_log_probs: vec![(0.5f32).ln(); t * b],
             behaviour_logits: vec![],
             rewards: vec![1.0; t * b],

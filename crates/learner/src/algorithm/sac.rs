@@ -18,28 +18,28 @@
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
+use herd_core::Env;
 use herd_core::HerdRng;
 use herd_core::advantage::nstep::NStepParams;
 use herd_core::loss::{SacTargetInput, SacTargetParams, default_target_entropy, sac_q_targets};
 use herd_core::optim::{Optimizer, OptimizerKind};
+use herd_core::policy::PolicyArchitecture;
 use herd_core::policy::params::{FileHeader, ParamStore};
 use herd_core::policy::{
     Activation, SquashedGaussianActor, SquashedGaussianSpec, TwinQ, TwinQSpec, with_f32_slice,
 };
 use herd_core::replay::{ActionLayout, Prioritization, ReplayBuffer, SampleBatch, beta_at};
-use herd_core::policy::PolicyArchitecture;
 use herd_core::rollout::Rollout;
-use herd_core::Env;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::files::POLICY_FILE;
 use super::files::{file, from_json, json_bytes};
+use super::off_policy::{FeedScratch, ReplaySchedule, push_rollout, run_due};
 use super::{ActorHints, Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{ReplayConfig, SacConfig, TrainConfig};
 use crate::error::{LearnerError, Result};
-use super::files::POLICY_FILE;
-use super::off_policy::{FeedScratch, ReplaySchedule, push_rollout, run_due};
 
 const CRITIC_FILE: &str = "critic.safetensors";
 const TARGET_FILE: &str = "critic_target.safetensors";
@@ -149,8 +149,10 @@ impl SacLearner {
     }
 
     fn log_alpha_tensor(&self) -> Result<Tensor> {
-        let (_, v) =
-            self.log_alpha.iter().next().ok_or_else(|| LearnerError::Checkpoint { path: "log_alpha".into(), detail: "no log α parameter".into() })?;
+        let (_, v) = self.log_alpha.iter().next().ok_or_else(|| LearnerError::Checkpoint {
+            path: "log_alpha".into(),
+            detail: "no log α parameter".into(),
+        })?;
         Ok(v.as_tensor().clone())
     }
 
@@ -356,7 +358,7 @@ mod tests {
         let age = RolloutAge { versions_behind: 0, before_last_update: false };
         let mut total = 0;
         for round in 0..6u64 {
-            let r = crate::test_support::random_rollout(&mut venv, 16, &mut rng, round);
+            let r = herd_core::rollout::random_rollout(&mut venv, 16, &mut rng, round).unwrap();
             s.offer(r, age).unwrap();
             if let Some(t) = s.train(0.0).unwrap() {
                 total += t.updates;

@@ -141,7 +141,8 @@ mod tests {
     #[test]
     fn join_refuses_another_protocol_version() {
         let shared = Shared::default();
-        let e = join(&shared, &template(ActorHints::default()), "run", request(PROTOCOL_VERSION + 1)).unwrap_err();
+        let e = join(&shared, &template(ActorHints::default()), "run", request(PROTOCOL_VERSION + 1))
+            .unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("protocol version mismatch"), "{e}");
         assert_eq!(shared.state().next_actor_id, 0, "no id is spent on a refused actor");

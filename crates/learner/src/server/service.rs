@@ -170,32 +170,27 @@ impl pb::learner_server::Learner for LearnerService {
 
 /// The `Status` answer.
 pub fn status_response(shared: &Shared) -> pb::StatusResponse {
-
-        let wall = shared.wall_seconds();
-        let st = shared.state().clone();
-        let live = shared.live().clone();
-        pb::StatusResponse {
-            run_id: st.run_id.clone(),
-            env_id: shared.env_id.clone(),
-            algo: shared.algo.clone(),
-            env_steps: st.env_steps,
-            sps: live.sps,
-            updates: st.updates,
-            policy_version: shared.weights_version.load(Ordering::Acquire),
-            connected_actors: shared.connected.load(Ordering::Acquire),
-            policy_lag_mean: if live.lag_count == 0 { 0.0 } else { live.lag_sum / live.lag_count as f64 },
-            policy_lag_max: live.lag_max,
-            rollouts_accepted: st.rollouts_accepted,
-            rollouts_trained: st.rollouts_trained,
-            rejected: st
-                .rejected
-                .iter()
-                .map(|(k, v)| pb::ReasonCount { reason: k.clone(), count: *v })
-                .collect(),
-            mean_return_last20: st.mean_recent_return(),
-            episodes: st.episodes,
-            queue_depth: live.queue_depth,
-            wall_seconds: wall,
-            finished: shared.budget_reached.load(Ordering::Acquire),
-        }
+    let wall = shared.wall_seconds();
+    let st = shared.state().clone();
+    let live = shared.live().clone();
+    pb::StatusResponse {
+        run_id: st.run_id.clone(),
+        env_id: shared.env_id.clone(),
+        algo: shared.algo.clone(),
+        env_steps: st.env_steps,
+        sps: live.sps,
+        updates: st.updates,
+        policy_version: shared.weights_version.load(Ordering::Acquire),
+        connected_actors: shared.connected.load(Ordering::Acquire),
+        policy_lag_mean: if live.lag_count == 0 { 0.0 } else { live.lag_sum / live.lag_count as f64 },
+        policy_lag_max: live.lag_max,
+        rollouts_accepted: st.rollouts_accepted,
+        rollouts_trained: st.rollouts_trained,
+        rejected: st.rejected.iter().map(|(k, v)| pb::ReasonCount { reason: k.clone(), count: *v }).collect(),
+        mean_return_last20: st.mean_recent_return(),
+        episodes: st.episodes,
+        queue_depth: live.queue_depth,
+        wall_seconds: wall,
+        finished: shared.budget_reached.load(Ordering::Acquire),
+    }
 }

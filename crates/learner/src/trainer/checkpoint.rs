@@ -14,8 +14,8 @@ use std::collections::BTreeMap;
 
 use herd_core::policy::params::{read_file, write_atomic};
 
-use crate::error::{LearnerError, Result, io_err};
 use super::state::RunState;
+use crate::error::{LearnerError, Result, io_err};
 
 const POLICY: &str = crate::algorithm::files::POLICY_FILE;
 const STATE: &str = "state.json";

@@ -147,7 +147,10 @@ impl Trainer {
                 return Ok(Progress::Running);
             }
         };
-        let age = RolloutAge { versions_behind: lag, before_last_update: r.policy_version < self.last_update_version };
+        let age = RolloutAge {
+            versions_behind: lag,
+            before_last_update: r.policy_version < self.last_update_version,
+        };
         let steps = r.env_steps();
         let episodes = r.episodes.clone();
         let actor_state = if deterministic { Some(r.actor_state.clone()) } else { None };
@@ -174,7 +177,11 @@ impl Trainer {
                 let now = st.env_steps;
                 for (ret, _) in episodes {
                     if st.record_episode(ret, threshold, now, seconds) {
-                        tracing::info!(env_steps = now, seconds, "solved: mean of the last 20 returns reached {threshold}");
+                        tracing::info!(
+                            env_steps = now,
+                            seconds,
+                            "solved: mean of the last 20 returns reached {threshold}"
+                        );
                     }
                 }
                 drop(st);
@@ -208,11 +215,13 @@ impl Trainer {
             shared.live().last = self.metrics;
         }
         let every = self.cfg.learner.publish_every as u64;
-        let publish = trained.is_some_and(|t| t.updates > 0 && (updates.is_multiple_of(every) || t.updates >= every || done));
+        let publish = trained
+            .is_some_and(|t| t.updates > 0 && (updates.is_multiple_of(every) || t.updates >= every || done));
         // A deterministic actor waits for a new version after every rollout.
         if publish || deterministic {
             let hints = self.algo.actor_hints(progress);
-            let version = self.publisher.publish(&shared, self.algo.actor_weights()?, hints.exploration_floor, done);
+            let version =
+                self.publisher.publish(&shared, self.algo.actor_weights()?, hints.exploration_floor, done);
             if trained.is_some_and(|t| t.updates > 0) {
                 self.last_update_version = version;
             }
@@ -225,7 +234,9 @@ impl Trainer {
         if dt >= 1.0 || done {
             report(&mut self.reporter, &shared, &self.metrics, env_steps, updates, dt, queue_len);
         }
-        if self.algo.at_boundary() && self.last_ckpt.elapsed().as_secs_f64() >= self.cfg.learner.checkpoint_every_seconds {
+        if self.algo.at_boundary()
+            && self.last_ckpt.elapsed().as_secs_f64() >= self.cfg.learner.checkpoint_every_seconds
+        {
             self.save()?;
             self.last_ckpt = Instant::now();
         }
@@ -251,7 +262,14 @@ impl Trainer {
             st.weights_version = now.weights_version;
         }
         let keep = self.cfg.learner.keep_checkpoints as usize;
-        let dir = checkpoint::write(&self.run_dir, &self.algo.save()?, &st, &self.boundary.actor_state, &self.config_toml, keep)?;
+        let dir = checkpoint::write(
+            &self.run_dir,
+            &self.algo.save()?,
+            &st,
+            &self.boundary.actor_state,
+            &self.config_toml,
+            keep,
+        )?;
         tracing::info!(checkpoint = %dir.display(), "checkpoint written");
         Ok(())
     }

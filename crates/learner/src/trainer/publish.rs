@@ -24,7 +24,13 @@ impl Publisher {
 
     /// Publishes `safetensors` as the next version (with the ε floor and whether the run is
     /// over) and returns that version.
-    pub fn publish(&self, shared: &Shared, safetensors: Vec<u8>, exploration_floor: f64, run_finished: bool) -> u64 {
+    pub fn publish(
+        &self,
+        shared: &Shared,
+        safetensors: Vec<u8>,
+        exploration_floor: f64,
+        run_finished: bool,
+    ) -> u64 {
         let version = shared.weights_version.load(Ordering::Acquire) + 1;
         let mut w = pb::Weights::new(version, safetensors);
         w.exploration_floor = exploration_floor;

@@ -123,4 +123,3 @@ pub(crate) fn report(
     }
     tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
 }
-
