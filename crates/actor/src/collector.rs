@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, anyhow, bail};
 use herd_core::env::GymEnv;
 use herd_core::env::vec_env::{Actions, VecEnv, VecEnvSnapshot};
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
@@ -17,7 +16,8 @@ use herd_wire::{pb, rollout_to_wire};
 use rand::SeedableRng;
 use tokio::sync::watch;
 
-use crate::session::Outbox;
+use crate::error::{ActorError, Result};
+use crate::outbox::Outbox;
 
 /// Everything a deterministic actor needs to continue exactly (sent with every rollout in
 /// deterministic mode, handed back by a resumed learner).
@@ -44,7 +44,7 @@ pub(crate) fn stepping_loop(
     let (t, b) = (join.unroll_length as usize, join.num_envs as usize);
     let mut venv = VecEnv::make(&join.env_id, b, join.seed, threads as usize)?;
     if venv.obs_dim() != o || *venv.action_space() != space {
-        bail!("the learner's policy does not fit {}", join.env_id);
+        return Err(ActorError::Mismatch { what: "policy", env_id: join.env_id.clone() });
     }
     let mut rng = HerdRng::seed_from_u64(join.seed ^ 0x9e37_79b9_7f4a_7c15);
     let mut random_steps_left = join.random_steps;
@@ -53,8 +53,7 @@ pub(crate) fn stepping_loop(
     let mut pink = (join.action_noise() == pb::ActionNoise::Pink && space.is_continuous())
         .then(|| PinkNoise::new(b * space.flat_dim(), DEFAULT_OCTAVES, &mut rng));
     if !join.resume_state.is_empty() {
-        let snap: ActorSnapshot =
-            serde_json::from_slice(&join.resume_state).context("the learner's resume state")?;
+        let snap: ActorSnapshot = serde_json::from_slice(&join.resume_state)?;
         venv.restore(snap.venv)?;
         rng = snap.rng;
         random_steps_left = snap.random_steps_left;
@@ -64,10 +63,10 @@ pub(crate) fn stepping_loop(
         }
         tracing::info!(sequence, "restored the deterministic actor state");
     }
-    let first = weights.borrow_and_update().clone().ok_or_else(|| anyhow!("no weights"))?;
+    let first = weights.borrow_and_update().clone().ok_or(ActorError::SessionEnded("no weights"))?;
     let mut policy = Behaviour::from_bytes(&first.safetensors, &format!("weights v{}", first.version))?;
     if policy.obs_dim() != o {
-        bail!("the weights do not fit {}", join.env_id);
+        return Err(ActorError::Mismatch { what: "weights", env_id: join.env_id.clone() });
     }
     let mut version = first.version;
     let mut floor = first.exploration_floor;

@@ -13,19 +13,21 @@
 
 //!
 //! Layers: [`run_actor`] (here) reconnects with backoff; `session` joins and runs one session's
-//! streams and outbox; `collector` steps the environments and collects rollouts on its own
-//! thread.
+//! streams; `collector` steps the environments and collects rollouts on its own thread and
+//! hands them to the `outbox` (at most two unacknowledged).
 
 mod collector;
+mod error;
+mod outbox;
 mod session;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
 use herd_wire::signal::shutdown_signal;
 use rand::{Rng, SeedableRng};
 
+pub use error::{ActorError, Result};
 use session::{SessionEnd, session};
 
 /// How to run an actor.
@@ -79,7 +81,8 @@ pub fn run_actor(opts: ActorOptions) -> Result<()> {
         .worker_threads(1)
         .enable_all()
         .thread_name("herd-actor-io")
-        .build()?;
+        .build()
+        .map_err(ActorError::Start)?;
     rt.block_on(actor_main(opts))
 }
 
@@ -110,7 +113,7 @@ async fn actor_main(opts: ActorOptions) -> Result<()> {
                 }
                 failures += 1;
                 if opts.max_attempts.is_some_and(|m| failures >= m) {
-                    return Err(e.context(format!("giving up after {failures} attempts")));
+                    return Err(ActorError::GaveUp { attempts: failures, last: Box::new(e) });
                 }
                 // Full jitter (AWS architecture blog, "Exponential Backoff and Jitter").
                 let sleep = delay.mul_f64(rng.random_range(0.5..1.0));

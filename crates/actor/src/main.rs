@@ -19,5 +19,5 @@ fn main() -> Result<()> {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
     herd_wire::logging::init();
-    run_actor(Cli::parse().args.options())
+    Ok(run_actor(Cli::parse().args.options())?)
 }

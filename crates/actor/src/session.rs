@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use anyhow::{Context, Result, anyhow, bail};
 use herd_core::Space;
 use herd_wire::{ConnectOptions, PROTOCOL_VERSION, pb};
 use tokio::sync::{mpsc, watch};
@@ -14,6 +13,8 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use crate::ActorOptions;
 use crate::collector::stepping_loop;
+use crate::error::{ActorError, Result};
+use crate::outbox::{MAX_IN_FLIGHT, Outbox};
 
 /// Why a session with the learner ended.
 pub(crate) enum SessionEnd {
@@ -44,10 +45,10 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
             hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "unknown".into()),
         })
         .await
-        .context("join")?
+        .map_err(|status| ActorError::Call { call: "join", status })?
         .into_inner();
-    let arch = join.policy.as_ref().ok_or_else(|| anyhow!("join: no policy architecture"))?;
-    let space = Space::try_from(arch.action_space.as_ref().ok_or_else(|| anyhow!("join: no action space"))?)?;
+    let arch = join.policy.as_ref().ok_or(ActorError::Join("no policy architecture"))?;
+    let space = Space::try_from(arch.action_space.as_ref().ok_or(ActorError::Join("no action space"))?)?;
     let obs_dim = arch.obs_dim as usize;
     tracing::info!(
         actor_id = join.actor_id,
@@ -62,7 +63,7 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     let mut weights_stream = client
         .watch_weights(pb::WatchWeightsRequest { run_id: join.run_id.clone(), have_version: 0 })
         .await
-        .context("watch weights")?
+        .map_err(|status| ActorError::Call { call: "watch weights", status })?
         .into_inner();
     let watcher = tokio::spawn(async move {
         while let Some(w) = weights_stream.message().await? {
@@ -77,7 +78,7 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     // The first weights, before acting.
     wrx.wait_for(|w| w.is_some())
         .await
-        .map_err(|_| anyhow!("weights stream ended before the first weights"))?;
+        .map_err(|_| ActorError::SessionEnded("the weights stream ended before the first weights"))?;
 
     let (rtx, rrx) = mpsc::channel::<pb::Rollout>(1);
     let stop = Arc::new(AtomicBool::new(false));
@@ -89,14 +90,20 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
         let (stop, join, wrx, in_flight) = (stop.clone(), join.clone(), wrx.clone(), in_flight.clone());
         let threads = opts.env_threads.unwrap_or(join.env_threads).max(1);
         let rt = tokio::runtime::Handle::current();
-        std::thread::Builder::new().name("herd-actor-step".into()).spawn(move || {
-            let outbox = Outbox { tx: rtx, in_flight, rt, stop: stop.clone() };
-            stepping_loop(&join, (obs_dim, space), threads, wrx, outbox, &stop)
-        })?
+        std::thread::Builder::new()
+            .name("herd-actor-step".into())
+            .spawn(move || {
+                let outbox = Outbox { tx: rtx, in_flight, rt, stop: stop.clone() };
+                stepping_loop(&join, (obs_dim, space), threads, wrx, outbox, &stop)
+            })
+            .map_err(ActorError::Start)?
     };
     let result = async {
-        let mut acks =
-            client.stream_rollouts(ReceiverStream::new(rrx)).await.context("stream rollouts")?.into_inner();
+        let mut acks = client
+            .stream_rollouts(ReceiverStream::new(rrx))
+            .await
+            .map_err(|status| ActorError::Call { call: "stream rollouts", status })?
+            .into_inner();
         let mut finished = wrx.clone();
         loop {
             let msg = tokio::select! {
@@ -104,7 +111,7 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
                 w = finished.wait_for(|w| w.as_ref().is_some_and(|w| w.run_finished)) => match w {
                     Ok(_) => return Ok(SessionEnd::Finished),
                     // The weights stream ended (the learner or the link went away): reconnect.
-                    Err(_) => bail!("the weights stream ended"),
+                    Err(_) => return Err(ActorError::SessionEnded("the weights stream ended")),
                 },
             };
             if let Ok(Some(_)) = &msg {
@@ -116,8 +123,8 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
                     tracing::debug!(seq = ack.sequence, reason = %ack.reason, "rollout dropped")
                 }
                 Ok(Some(_)) => {}
-                Ok(None) => bail!("the learner closed the rollout stream"),
-                Err(status) => return Err(anyhow!(status).context("rollout stream")),
+                Ok(None) => return Err(ActorError::SessionEnded("the learner closed the rollout stream")),
+                Err(status) => return Err(ActorError::Call { call: "rollout stream", status }),
             }
         }
     }
@@ -125,47 +132,14 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     stop.store(true, Ordering::Release);
     in_flight.close();
     watcher.abort();
-    let stepped = tokio::task::spawn_blocking(move || stepper.join()).await?;
+    let stepped = tokio::task::spawn_blocking(move || stepper.join())
+        .await
+        .map_err(|_| ActorError::SteppingPanicked)?;
     match stepped {
         Ok(Ok(())) => {}
         // A failure of the stepping thread is the real cause of whatever ended the stream.
-        Ok(Err(e)) => return Err(e.context("stepping environments")),
-        Err(_) => bail!("the stepping thread panicked"),
+        Ok(Err(e)) => return Err(ActorError::Stepping(Box::new(e))),
+        Err(_) => return Err(ActorError::SteppingPanicked),
     }
     result
-}
-
-/// Unacknowledged rollouts an actor may have in flight.
-const MAX_IN_FLIGHT: usize = 2;
-
-/// Where the stepping thread puts finished rollouts.
-pub(crate) struct Outbox {
-    pub(crate) tx: mpsc::Sender<pb::Rollout>,
-    pub(crate) in_flight: Arc<tokio::sync::Semaphore>,
-    pub(crate) rt: tokio::runtime::Handle,
-    pub(crate) stop: Arc<AtomicBool>,
-}
-
-impl Outbox {
-    /// Waits for a free in-flight slot, then queues the rollout; false once the session ended.
-    /// Never blocks past the end of the session: a dead connection may keep the stream's
-    /// receiver alive (and full) for a while, so the wait rechecks the stop flag.
-    pub(crate) fn send(&self, mut r: pb::Rollout) -> bool {
-        match self.rt.block_on(self.in_flight.acquire()) {
-            Ok(permit) => permit.forget(),
-            Err(_) => return false,
-        }
-        loop {
-            match self.rt.block_on(self.tx.send_timeout(r, Duration::from_millis(200))) {
-                Ok(()) => return true,
-                Err(mpsc::error::SendTimeoutError::Timeout(back)) => {
-                    if self.stop.load(Ordering::Acquire) {
-                        return false;
-                    }
-                    r = back;
-                }
-                Err(mpsc::error::SendTimeoutError::Closed(_)) => return false,
-            }
-        }
-    }
 }

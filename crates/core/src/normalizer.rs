@@ -7,9 +7,8 @@
 
 use std::collections::HashMap;
 
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
 
-use crate::policy::params::vector_f64;
 use crate::{HerdError, Result};
 
 /// Added to the variance before taking its square root (SB3's `epsilon`).
@@ -164,6 +163,11 @@ impl RewardNormalizer {
         let c = self.stats.clip;
         rewards.iter_mut().for_each(|r| *r = (*r as f64 * s).clamp(-c, c) as f32);
     }
+}
+
+/// A 1-D f64 tensor on the CPU (how the statistics are stored beside the policy's tensors).
+fn vector_f64(data: &[f64]) -> Result<Tensor> {
+    Ok(Tensor::from_slice(data, data.len(), &Device::Cpu)?.to_dtype(DType::F64)?)
 }
 
 #[cfg(test)]

@@ -4,9 +4,9 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
 
 use herd_core::rollout::Rollout;
 use herd_wire::{RolloutShape, pb};
@@ -94,17 +94,9 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     let (publisher, weights_rx) = Publisher::new(first);
     let architecture = algo.architecture();
 
-    let shared = Arc::new(Shared {
-        max_policy_lag: cfg.learner.max_policy_lag,
-        weights_version: AtomicU64::new(state.weights_version),
-        env_id: cfg.env_id.clone(),
-        algo: cfg.algo.name().into(),
-        actor_resume: Mutex::new(actor_state),
-        ..Default::default()
-    });
     let run_id = state.run_id.clone();
-    *shared.state() = state;
-    *shared.started.lock().unwrap_or_else(|p| p.into_inner()) = Some(Instant::now());
+    let shared =
+        Arc::new(Shared::new(&cfg.env_id, cfg.algo.name(), cfg.learner.max_policy_lag, state, actor_state));
 
     let (queue_tx, queue_rx) = mpsc::channel::<Rollout>(cfg.learner.queue_capacity as usize);
     let template = JoinTemplate {

@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::safetensors::Load;
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 pub use crate::io::{read_file, write_atomic};
@@ -202,9 +202,4 @@ pub fn expect_format(header: &FileHeader, format: &str, version: u32, source: &s
         ));
     }
     Ok(())
-}
-
-/// A 1-D f32 tensor on the CPU (for extra tensors such as normaliser statistics).
-pub fn vector_f64(data: &[f64]) -> Result<Tensor> {
-    Ok(Tensor::from_slice(data, data.len(), &Device::Cpu)?.to_dtype(DType::F64)?)
 }

@@ -1,8 +1,13 @@
 //! Shared by the reference-vector tests: where the vectors live and how to read them.
 //!
-//! The vectors come from `../shared/reference/` (independent implementations: rlax, SB3,
-//! CleanRL, Gymnasium 1.4.0; see that folder's README for the conventions). The directory is
-//! `$HERD_REFERENCE_DIR` when set, else `../shared/reference` relative to the repository root.
+//! By default the vectors are the repository's own, in `reference/` at its root: made by
+//! `reference/make_reference.py` (independent NumPy float64 implementations of V-trace, SB3's
+//! GAE and CleanRL's PPO loss, and trajectories of Gymnasium 1.4.0 itself on numpy 2.4.6; see
+//! `reference/README.md` for the conventions, the seeds and how to regenerate them). Setting
+//! `$HERD_REFERENCE_DIR` reads another directory of files in the same schema instead (give it
+//! as an absolute path: the tests run in `crates/core`), e.g. the shared set made with rlax, SB3,
+//! CleanRL and Gymnasium: `HERD_REFERENCE_DIR="$PWD/../shared/reference"` from the repository
+//! root. `.ci/run` runs the reference tests against both when that folder exists.
 //! A missing file is a test failure, never a skip: the tests must not pass vacuously.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -15,12 +20,13 @@ pub const ABS_TOL: f64 = 1e-9;
 /// Relative tolerance, always used together with [`ABS_TOL`].
 pub const REL_TOL: f64 = 1e-9;
 
-/// The directory holding the reference JSON files.
+/// The directory holding the reference JSON files: `$HERD_REFERENCE_DIR` when set, else the
+/// repository's `reference/`.
 pub fn reference_dir() -> PathBuf {
     match std::env::var_os("HERD_REFERENCE_DIR") {
         Some(dir) => PathBuf::from(dir),
         // CARGO_MANIFEST_DIR is crates/core; the repository root is two levels up.
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/reference"),
+        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../reference"),
     }
 }
 

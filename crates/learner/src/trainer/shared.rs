@@ -35,6 +35,31 @@ pub struct Shared {
 }
 
 impl Shared {
+    /// The shared state of a run of `algo` on `env_id` whose counters are `state` (fresh, or
+    /// from a checkpoint) and whose deterministic actor resumes from `actor_resume`; the clock
+    /// of [`Shared::wall_seconds`] starts now.
+    pub fn new(
+        env_id: &str,
+        algo: &str,
+        max_policy_lag: u64,
+        state: RunState,
+        actor_resume: Vec<u8>,
+    ) -> Self {
+        Self {
+            weights_version: AtomicU64::new(state.weights_version),
+            state: Mutex::new(state),
+            live: Mutex::new(LiveStats::default()),
+            max_policy_lag,
+            connected: AtomicU32::new(0),
+            finished: AtomicBool::new(false),
+            budget_reached: AtomicBool::new(false),
+            env_id: env_id.to_string(),
+            algo: algo.to_string(),
+            started: Mutex::new(Some(Instant::now())),
+            actor_resume: Mutex::new(actor_resume),
+        }
+    }
+
     /// The run's counters (never held across an `.await`).
     pub fn state(&self) -> MutexGuard<'_, RunState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())

@@ -1,0 +1,164 @@
+//! The learner's gRPC service in-process on 127.0.0.1: `Join`, and a rollout stream whose
+//! messages are validated once and enqueued (valid), acknowledged as dropped (stale) or end the
+//! stream with the precise status (malformed, from the future), each counted by reason.
+
+#![allow(clippy::unwrap_used)]
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use herd_core::policy::{PolicyArchitecture, PolicySpec};
+use herd_core::rollout::random_rollout;
+use herd_core::{HerdRng, Space, VecEnv};
+use herd_learner::algorithm::ActorHints;
+use herd_learner::server::{JoinTemplate, LearnerService};
+use herd_learner::trainer::state::RunState;
+use herd_learner::trainer::{Publisher, Shared};
+use herd_wire::{ConnectOptions, PROTOCOL_VERSION, RolloutShape, pb, rollout_to_wire};
+use rand::SeedableRng;
+use tokio::sync::mpsc;
+
+const T: usize = 8;
+const B: usize = 2;
+
+struct Served {
+    client: herd_wire::Client,
+    queue: mpsc::Receiver<herd_core::rollout::Rollout>,
+    shared: Arc<Shared>,
+    _publisher: Publisher,
+}
+
+async fn serve() -> Served {
+    let state = RunState { weights_version: 5, ..Default::default() };
+    let shared = Arc::new(Shared::new("CartPole-v1", "impala", 3, state, Vec::new()));
+    let (publisher, weights) = Publisher::new(pb::Weights::new(5, vec![1, 2, 3]));
+    let (tx, queue) = mpsc::channel(8);
+    let template = JoinTemplate {
+        env_id: "CartPole-v1".into(),
+        num_envs: B as u32,
+        unroll_length: T as u32,
+        seed: 1,
+        policy: PolicyArchitecture::ActorCritic(PolicySpec::new(4, Space::Discrete { n: 2 })),
+        max_policy_lag: 3,
+        env_threads: 1,
+        synchronous: false,
+        actors: 1,
+        hints: ActorHints::default(),
+    };
+    let shape = RolloutShape {
+        run_id: "run-1".into(),
+        t: T,
+        b: B,
+        obs_dim: 4,
+        action_space: Space::Discrete { n: 2 },
+    };
+    let service = LearnerService {
+        shared: shared.clone(),
+        queue: tx,
+        weights,
+        template: Arc::new(template),
+        shape: Arc::new(shape),
+    };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(pb::learner_server::LearnerServer::new(service))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    let client = herd_wire::connect(&ConnectOptions { url: format!("http://{addr}"), ..Default::default() })
+        .await
+        .unwrap();
+    Served { client, queue, shared, _publisher: publisher }
+}
+
+fn wire_rollout(seq: u64, version: u64) -> pb::Rollout {
+    let mut venv = VecEnv::make("CartPole-v1", B, 3 + seq, 1).unwrap();
+    let mut rng = HerdRng::seed_from_u64(seq);
+    let mut r = random_rollout(&mut venv, T, &mut rng, seq).unwrap();
+    r.policy_version = version;
+    r.behaviour_logits = vec![0.0; T * B * 2];
+    rollout_to_wire(&r, "run-1", 4)
+}
+
+/// Sends `msgs` on one stream and collects what comes back until the stream ends.
+async fn stream(
+    c: &mut herd_wire::Client,
+    msgs: Vec<pb::Rollout>,
+) -> Vec<Result<pb::RolloutAck, tonic::Status>> {
+    let mut acks = c.stream_rollouts(tokio_stream::iter(msgs)).await.unwrap().into_inner();
+    let mut out = Vec::new();
+    loop {
+        match tokio::time::timeout(Duration::from_secs(10), acks.message()).await.unwrap() {
+            Ok(Some(a)) => out.push(Ok(a)),
+            Ok(None) => break,
+            Err(s) => {
+                out.push(Err(s));
+                break;
+            }
+        }
+    }
+    out
+}
+
+#[tokio::test]
+async fn join_answers_the_run_and_counts_the_actor() {
+    let mut s = serve().await;
+    let req = pb::JoinRequest { protocol_version: PROTOCOL_VERSION, build: "t".into(), hostname: "h".into() };
+    let j = s.client.join(req.clone()).await.unwrap().into_inner();
+    assert_eq!(
+        (j.run_id.as_str(), j.actor_id, j.num_envs, j.unroll_length),
+        ("run-1", 0, B as u32, T as u32)
+    );
+    assert_eq!(j.weights_version, 5);
+    assert_eq!(s.client.join(req).await.unwrap().into_inner().actor_id, 1);
+    let bad =
+        pb::JoinRequest { protocol_version: PROTOCOL_VERSION + 1, build: "t".into(), hostname: "h".into() };
+    assert_eq!(s.client.join(bad).await.unwrap_err().code(), tonic::Code::FailedPrecondition);
+}
+
+#[tokio::test]
+async fn valid_rollouts_are_enqueued_and_stale_ones_acked_as_dropped() {
+    let mut s = serve().await;
+    let acks = stream(&mut s.client, vec![wire_rollout(0, 5), wire_rollout(1, 1), wire_rollout(2, 4)]).await;
+    let acks: Vec<pb::RolloutAck> = acks.into_iter().map(Result::unwrap).collect();
+    assert_eq!(acks.len(), 3);
+    assert!(acks[0].accepted && acks[0].sequence == 0);
+    assert!(!acks[1].accepted && acks[1].reason == "stale", "5 − 1 > max_policy_lag 3: {:?}", acks[1]);
+    assert!(acks[2].accepted);
+    let first = s.queue.recv().await.unwrap();
+    assert_eq!((first.sequence, first.policy_version, first.t, first.b), (0, 5, T, B));
+    assert_eq!(s.queue.recv().await.unwrap().sequence, 2);
+    let st = s.shared.state().clone();
+    assert_eq!(st.rollouts_accepted, 2);
+    assert_eq!(st.rejected.get("stale"), Some(&1));
+}
+
+#[tokio::test]
+async fn a_malformed_or_future_rollout_ends_the_stream_with_invalid_argument() {
+    let mut s = serve().await;
+    let mut nan = wire_rollout(0, 5);
+    nan.rewards.as_mut().unwrap().data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let out = stream(&mut s.client, vec![nan, wire_rollout(1, 5)]).await;
+    assert_eq!(out.len(), 1, "nothing is read after the bad message");
+    let e = out[0].as_ref().unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("non_finite") && e.message().contains("rewards"), "{}", e.message());
+
+    let out = stream(&mut s.client, vec![wire_rollout(2, 6)]).await;
+    let e = out[0].as_ref().unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("newer than the learner's 5"), "{}", e.message());
+
+    let mut wrong_run = wire_rollout(3, 5);
+    wrong_run.run_id = "another".into();
+    let out = stream(&mut s.client, vec![wrong_run]).await;
+    assert_eq!(out[0].as_ref().unwrap_err().code(), tonic::Code::FailedPrecondition);
+
+    let st = s.shared.state().clone();
+    assert_eq!(st.rollouts_accepted, 0);
+    for reason in ["non_finite", "future_version", "wrong_run_id"] {
+        assert_eq!(st.rejected.get(reason), Some(&1), "{reason}: {:?}", st.rejected);
+    }
+    assert!(s.queue.try_recv().is_err(), "nothing reached the trainer");
+}
