@@ -1,0 +1,30 @@
+//! The sections of the training configuration, one struct per concern, each with the `check`
+//! of its own keys next to it: `algorithms` holds the hyperparameters of IMPALA, PPO, DQN and
+//! SAC; `run` the actors, the policy network, the replay buffer, the learner and the server.
+
+mod algorithms;
+mod run;
+
+pub use algorithms::{DqnConfig, ImpalaConfig, OptimizerName, PpoConfig, PpoMode, SacConfig, ScheduleName};
+pub use run::{ActivationName, ActorsConfig, LearnerConfig, PolicyConfig, ReplayConfig, ServerConfig};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::check::Check;
+
+    #[test]
+    fn every_sections_defaults_pass_its_check() {
+        let mut c = Check::new();
+        ActorsConfig::default().check(&mut c);
+        PolicyConfig::default().check(&mut c);
+        ImpalaConfig::default().check(&mut c);
+        PpoConfig::default().check(&mut c, &ActorsConfig::default());
+        DqnConfig::default().check(&mut c);
+        SacConfig::default().check(&mut c);
+        ReplayConfig::default().check(&mut c);
+        LearnerConfig::default().check(&mut c);
+        ServerConfig::default().check(&mut c);
+        c.finish().unwrap();
+    }
+}

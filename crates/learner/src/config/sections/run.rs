@@ -1,0 +1,229 @@
+//! The sections around the algorithm: the actors, the policy network, the replay buffer, the
+//! learner's queue and checkpoints, and the gRPC server; each section's `check` holds its ranges.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::check::{Check, left_open};
+
+/// Actors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorsConfig {
+    /// Actor processes `herd train` starts (separate machines start their own).
+    pub count: u32,
+    /// Environments per actor, stepped as one VecEnv (a rollout's B).
+    pub num_envs: u32,
+    /// Steps per rollout (T). IMPALA's paper uses 20 (Atari) to 100.
+    pub unroll_length: u32,
+    /// Threads each actor steps its environments on.
+    pub env_threads: u32,
+}
+
+impl Default for ActorsConfig {
+    fn default() -> Self {
+        Self { count: 2, num_envs: 16, unroll_length: 32, env_threads: 1 }
+    }
+}
+
+impl ActorsConfig {
+    /// Checks every key against its range.
+    pub(crate) fn check(&self, c: &mut Check) {
+        c.range("count", self.count, 1..=1024);
+        c.range("num_envs", self.num_envs, 1..=65536);
+        c.range("unroll_length", self.unroll_length, 1..=10_000);
+        c.range("env_threads", self.env_threads, 1..=256);
+    }
+}
+
+/// Nonlinearity of the hidden layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActivationName {
+    /// Hyperbolic tangent (CleanRL's PPO).
+    Tanh,
+    /// Rectified linear unit, max(0, x).
+    Relu,
+}
+
+/// The actor-critic network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Hidden layer widths (CleanRL: `[64, 64]`).
+    pub hidden: Vec<usize>,
+    /// Hidden nonlinearity (CleanRL: tanh).
+    pub activation: ActivationName,
+    /// One torso with policy and value heads instead of two networks (faster, IMPALA-style).
+    pub shared_torso: bool,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self { hidden: vec![64, 64], activation: ActivationName::Tanh, shared_torso: false }
+    }
+}
+
+impl PolicyConfig {
+    /// Checks every key against its range.
+    pub(crate) fn check(&self, c: &mut Check) {
+        c.require(
+            !self.hidden.is_empty() || !self.shared_torso,
+            "hidden",
+            format_args!("{:?}", self.hidden),
+            "non-empty with a shared torso",
+        );
+        c.layer_widths("hidden", &self.hidden);
+    }
+}
+
+/// The replay buffer of dqn and sac (Schaul et al. 2016 for prioritised replay).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Transitions kept (the oldest are overwritten).
+    pub capacity: u64,
+    /// Proportional prioritisation instead of uniform sampling.
+    pub prioritized: bool,
+    /// Priority exponent α.
+    pub alpha: f64,
+    /// Initial importance-sampling exponent β, annealed linearly to 1 over the run.
+    pub beta0: f64,
+    /// Added to |δ| so that no transition has priority 0.
+    pub priority_eps: f64,
+    /// Transitions sampled per gradient update.
+    pub batch_size: u32,
+    /// Gradient updates per environment step, enforced by the learner: it trains exactly
+    /// ⌊ratio × inserted steps⌋ updates, and takes no new rollout while updates are due, so
+    /// fast actors wait (backpressure) and slow ones never cause extra updates.
+    pub replay_ratio: f64,
+    /// Environment steps collected (with uniformly random actions) before the first update.
+    pub learning_starts: u64,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 100_000,
+            prioritized: false,
+            alpha: 0.6,
+            beta0: 0.4,
+            priority_eps: 1e-6,
+            batch_size: 64,
+            replay_ratio: 0.25,
+            learning_starts: 1_000,
+        }
+    }
+}
+
+impl ReplayConfig {
+    /// Checks every key against its range.
+    pub(crate) fn check(&self, c: &mut Check) {
+        // `require`, not `range`: the message writes the bound as a power of two.
+        c.require((1..=1 << 28).contains(&self.capacity), "capacity", self.capacity, "in [1, 2^28]");
+        c.range("alpha", self.alpha, 0.0..=1.0);
+        c.range("beta0", self.beta0, 0.0..=1.0);
+        c.positive("priority_eps", self.priority_eps);
+        c.range("batch_size", self.batch_size, 1..=65536);
+        c.range("replay_ratio", self.replay_ratio, left_open(0.0, 1024.0));
+    }
+}
+
+/// The learner's queue, weights and checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Validated rollouts waiting for the trainer; when full, actors wait (backpressure).
+    pub queue_capacity: u32,
+    /// Rollouts from weights more than this many versions old are dropped and counted.
+    pub max_policy_lag: u64,
+    /// New weights are published every this many updates.
+    pub publish_every: u32,
+    /// A checkpoint is written every this many seconds of training (and at the end).
+    pub checkpoint_every_seconds: f64,
+    /// Checkpoints kept on disk (the newest ones).
+    pub keep_checkpoints: u32,
+    /// Deterministic mode: one actor, which waits for each new weights version before its
+    /// next unroll; the same seed then gives bit-identical parameters, also across a resume.
+    pub deterministic: bool,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            queue_capacity: 8,
+            max_policy_lag: 16,
+            publish_every: 1,
+            checkpoint_every_seconds: 30.0,
+            keep_checkpoints: 3,
+            deterministic: false,
+        }
+    }
+}
+
+impl LearnerConfig {
+    /// Checks every key against its range.
+    pub(crate) fn check(&self, c: &mut Check) {
+        c.range("queue_capacity", self.queue_capacity, 1..=4096);
+        c.at_least("publish_every", self.publish_every, 1);
+        c.positive("checkpoint_every_seconds", self.checkpoint_every_seconds);
+        c.at_least("keep_checkpoints", self.keep_checkpoints, 1);
+    }
+}
+
+/// The gRPC server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// Largest accepted message, bytes; larger rollouts are refused with OUT_OF_RANGE.
+    pub max_message_bytes: u64,
+    /// HTTP/2 keepalive ping interval, seconds.
+    pub keepalive_interval_seconds: f64,
+    /// A connection whose keepalive ping is not answered within this many seconds is closed.
+    pub keepalive_timeout_seconds: f64,
+    /// Name of the environment variable holding the bearer token every call must carry
+    /// (none: no authentication). The token itself never goes in a config file.
+    pub auth_token_env: Option<String>,
+    /// PEM certificate chain for TLS (with `tls_key`); none: plaintext.
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS.
+    pub tls_key: Option<PathBuf>,
+    /// Address of the Prometheus `/metrics` endpoint (none: not served).
+    pub metrics_listen: Option<String>,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 16 << 20,
+            keepalive_interval_seconds: 10.0,
+            keepalive_timeout_seconds: 20.0,
+            auth_token_env: None,
+            tls_cert: None,
+            tls_key: None,
+            metrics_listen: None,
+        }
+    }
+}
+
+impl ServerConfig {
+    /// Checks every key against its range, and that TLS has both its files or neither.
+    pub(crate) fn check(&self, c: &mut Check) {
+        // `require`, not `range`: the message writes the bound as a power of two.
+        c.require(
+            (1024..=1 << 31).contains(&self.max_message_bytes),
+            "max_message_bytes",
+            self.max_message_bytes,
+            "in [1024, 2^31]",
+        );
+        c.positive("keepalive_interval_seconds", self.keepalive_interval_seconds);
+        c.positive("keepalive_timeout_seconds", self.keepalive_timeout_seconds);
+        c.require(
+            self.tls_cert.is_some() == self.tls_key.is_some(),
+            "tls_cert/tls_key",
+            "one of them",
+            "both set or both unset",
+        );
+    }
+}
