@@ -106,6 +106,7 @@ pub fn random_rollout(venv: &mut VecEnv, t: usize, rng: &mut HerdRng, seq: u64) 
                 r.truncated_final_obs.extend_from_slice(f);
             }
         }
+        r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
     }
     r.obs.extend_from_slice(venv.obs());
     Ok(r)
