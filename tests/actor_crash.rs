@@ -54,7 +54,7 @@ fn killed_actor_is_replaced_and_training_goes_on() {
             .into_inner()
     });
     assert_eq!(health.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
-    // Prometheus /metrics serves the learner's gauges.
+    // Prometheus /metrics serves the learner's counters and gauges.
     let fetch = || {
         use std::io::{Read, Write};
         let mut tcp = std::net::TcpStream::connect(("127.0.0.1", metrics_port)).unwrap();
@@ -63,14 +63,14 @@ fn killed_actor_is_replaced_and_training_goes_on() {
         tcp.read_to_string(&mut body).unwrap();
         body
     };
-    // The gauges are refreshed once per second of training.
+    // The series are refreshed once per second of training.
     wait_for(Duration::from_secs(10), "the first metrics report", || {
         fetch().contains("herd_connected_actors 2")
     });
     let body = fetch();
     assert!(
         body.starts_with("HTTP/1.1 200")
-            && body.contains("herd_env_steps ")
+            && body.contains("herd_env_steps_total ")
             && body.contains("herd_connected_actors 2"),
         "{body}"
     );

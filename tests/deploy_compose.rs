@@ -170,7 +170,10 @@ fn compose_cluster_trains_and_survives_faults() {
     });
     let run_id = s.run_id.clone();
     let metrics = http_get(&format!("127.0.0.1:{metrics_port}"), "/metrics").unwrap_or_default();
-    assert!(metrics.contains("herd_env_steps"), "Prometheus metrics on the published port:\n{metrics}");
+    assert!(
+        metrics.contains("# TYPE herd_env_steps_total counter"),
+        "Prometheus metrics on the published port:\n{metrics}"
+    );
     wait_until(Duration::from_secs(10), "progress lines in the learner's log", || {
         (count(&logs(&learner), "progress") >= 2).then_some(())
     });

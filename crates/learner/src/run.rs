@@ -173,23 +173,15 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             .map_err(|e| LearnerError::Transport(format!("TLS: {e}")))?;
     }
 
-    let prom = crate::telemetry::prometheus::MetricsRegistry::new();
+    // One recorder per learner process, installed only when an endpoint is configured: without
+    // one, the trainer's recording is a no-op.
     if let Some(addr) = &cfg.server.metrics_listen {
-        let l = tokio::net::TcpListener::bind(addr)
-            .await
-            .map_err(|e| LearnerError::Transport(format!("metrics bind {addr}: {e}")))?;
-        tracing::info!(addr = %l.local_addr().map(|a| a.to_string()).unwrap_or_default(), "Prometheus metrics on /metrics");
-        let reg = prom.clone();
-        tokio::spawn(async move {
-            if let Err(e) = crate::telemetry::prometheus::serve_metrics(l, reg, std::future::pending()).await {
-                tracing::warn!("metrics endpoint stopped: {e}");
-            }
-        });
+        crate::telemetry::prometheus::install(addr).await?;
     }
     // Set once, by the trainer (budget reached, or an error) or by a signal.
     let (stop_tx, stop_rx) = watch::channel(false);
     let stop_tx = Arc::new(stop_tx);
-    let trainer = Trainer::new(algo, shared.clone(), publisher, cfg.clone(), run_dir.clone(), prom)?;
+    let trainer = Trainer::new(algo, shared.clone(), publisher, cfg.clone(), run_dir.clone())?;
     let trainer = {
         let (stop, handle) = (stop_tx.clone(), tokio::runtime::Handle::current());
         std::thread::Builder::new()

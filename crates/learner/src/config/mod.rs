@@ -488,7 +488,8 @@ pub struct ServerConfig {
     pub tls_cert: Option<PathBuf>,
     /// PEM private key for TLS.
     pub tls_key: Option<PathBuf>,
-    /// Address of the Prometheus `/metrics` endpoint (none: not served).
+    /// Address (`host:port`; the first address it resolves to) of the Prometheus `/metrics`
+    /// endpoint (none: not served, and nothing is recorded).
     pub metrics_listen: Option<String>,
 }
 

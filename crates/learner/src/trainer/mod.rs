@@ -31,7 +31,7 @@ use state::RunState;
 use crate::algorithm::{Algorithm, Intake, LearnMetrics, RolloutAge};
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result};
-use crate::telemetry::prometheus::MetricsRegistry;
+use crate::telemetry::prometheus as prom;
 
 /// What a finished run reports (also written as `summary.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -110,10 +110,9 @@ impl Trainer {
         publisher: Publisher,
         cfg: TrainConfig,
         run_dir: PathBuf,
-        prom: MetricsRegistry,
     ) -> Result<Self> {
         let config_toml = cfg.to_toml()?;
-        let mut reporter = Reporter::new(&run_dir, prom)?;
+        let mut reporter = Reporter::new(&run_dir)?;
         reporter.last_steps = shared.state().env_steps;
         let boundary = Boundary {
             state: shared.state().clone(),
@@ -166,6 +165,7 @@ impl Trainer {
                     live.lag_max = live.lag_max.max(lag);
                     live.queue_depth = queue_len as u32;
                 }
+                metrics::histogram!(prom::ROLLOUT_POLICY_LAG.name).record(lag as f64);
                 let threshold = self.cfg.solve_threshold();
                 let seconds = shared.wall_seconds();
                 let mut st = shared.state();
@@ -185,6 +185,7 @@ impl Trainer {
         }
         // Every update that is now due.
         let progress = (shared.state().env_steps as f64 / self.cfg.total_env_steps as f64).min(1.0);
+        let train_started = Instant::now();
         let trained = match self.algo.train(progress) {
             Ok(t) => t,
             Err(LearnerError::Core(herd_core::HerdError::NonFiniteGradients { .. })) => {
@@ -196,6 +197,9 @@ impl Trainer {
             }
             Err(e) => return Err(e),
         };
+        if trained.is_some_and(|t| t.updates > 0) {
+            metrics::histogram!(prom::UPDATE_DURATION.name).record(train_started.elapsed().as_secs_f64());
+        }
         let (updates, env_steps, done) = {
             let mut st = shared.state();
             if let Some(t) = &trained {
@@ -339,4 +343,106 @@ pub fn run_thread(
     let _ = stop.send(true);
     outcome?;
     finished
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use herd_core::HerdRng;
+    use herd_wire::pb;
+    use rand::SeedableRng;
+    use std::sync::atomic::AtomicU64;
+
+    /// A resumed IMPALA run (1000 steps and 50 updates before) trained on three rollouts of
+    /// 4 × 8 steps to its budget, under a recorder of its own: what `/metrics` would serve.
+    fn scrape_after_a_run() -> String {
+        let cfg = TrainConfig::parse(
+            "algo = \"impala\"\nenv_id = \"CartPole-v1\"\nseed = 1\ntotal_env_steps = 1096\n\
+             [actors]\nnum_envs = 4\nunroll_length = 8\n",
+            &[],
+        )
+        .unwrap();
+        let dir = std::env::temp_dir().join(format!("herd-prom-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let algo = crate::algorithm::build(&cfg).unwrap();
+        let shared = Arc::new(Shared {
+            max_policy_lag: cfg.learner.max_policy_lag,
+            weights_version: AtomicU64::new(1),
+            ..Default::default()
+        });
+        {
+            // The checkpoint's totals, and what the service counted at the boundary.
+            let mut st = shared.state();
+            (st.env_steps, st.updates, st.weights_version) = (1000, 50, 1);
+            st.rollouts_accepted = 3;
+            st.reject("unauthenticated");
+        }
+        let (publisher, _weights) = Publisher::new(pb::Weights::new(1, algo.actor_weights().unwrap()));
+        let recorder = prom::builder().unwrap().build_recorder();
+        let handle = recorder.handle();
+        metrics::with_local_recorder(&recorder, || {
+            prom::describe();
+            let mut trainer = Trainer::new(algo, shared.clone(), publisher, cfg, dir.clone()).unwrap();
+            let mut venv = herd_core::VecEnv::make("CartPole-v1", 4, 1, 1).unwrap();
+            let mut rng = HerdRng::seed_from_u64(0);
+            let progress: Vec<Progress> = (0..3)
+                .map(|seq| {
+                    let r = crate::test_support::random_rollout(&mut venv, 8, &mut rng, seq);
+                    trainer.on_rollout(r, 0).unwrap()
+                })
+                .collect();
+            assert_eq!(progress, [Progress::Running, Progress::Running, Progress::BudgetReached]);
+        });
+        let _ = std::fs::remove_dir_all(&dir);
+        handle.render()
+    }
+
+    #[test]
+    fn the_exporter_serves_the_runs_counters_gauges_and_histograms() {
+        let text = scrape_after_a_run();
+        let has = |line: &str| text.lines().any(|l| l == line);
+        for s in prom::COUNTERS {
+            assert!(has(&format!("# TYPE {} counter", s.name)), "{}:\n{text}", s.name);
+            assert!(has(&format!("# HELP {} {}", s.name, s.help)), "{}:\n{text}", s.name);
+        }
+        for s in prom::GAUGES {
+            assert!(has(&format!("# TYPE {} gauge", s.name)), "{}:\n{text}", s.name);
+            assert!(has(&format!("# HELP {} {}", s.name, s.help)), "{}:\n{text}", s.name);
+        }
+        for (s, _) in prom::HISTOGRAMS {
+            assert!(has(&format!("# TYPE {} histogram", s.name)), "{}:\n{text}", s.name);
+            assert!(has(&format!("# HELP {} {}", s.name, s.help)), "{}:\n{text}", s.name);
+        }
+        // The totals include the resumed run's: 1000 + 3 × 32 steps, 50 + 3 updates (IMPALA
+        // makes one per rollout).
+        for line in [
+            "herd_env_steps_total 1096",
+            "herd_updates_total 53",
+            "herd_rollouts_accepted_total 3",
+            "herd_rollouts_trained_total 3",
+            "herd_rollouts_rejected_total{reason=\"unauthenticated\"} 1",
+            "herd_connected_actors 0",
+            "herd_charts_queue_depth 0",
+        ] {
+            assert!(has(line), "{line}:\n{text}");
+        }
+        // Each update published a version, so the three rollouts (all of version 1) were 0, 1
+        // and 2 versions behind when their turn came.
+        for line in [
+            "herd_rollout_policy_lag_bucket{le=\"0\"} 1",
+            "herd_rollout_policy_lag_bucket{le=\"1\"} 2",
+            "herd_rollout_policy_lag_bucket{le=\"2\"} 3",
+            "herd_rollout_policy_lag_bucket{le=\"+Inf\"} 3",
+            "herd_rollout_policy_lag_sum 3",
+            "herd_rollout_policy_lag_count 3",
+            "herd_update_duration_seconds_count 3",
+            "herd_update_duration_seconds_bucket{le=\"+Inf\"} 3",
+        ] {
+            assert!(has(line), "{line}:\n{text}");
+        }
+        let sps = text.lines().find_map(|l| l.strip_prefix("herd_charts_sps ")).unwrap();
+        assert!(sps.parse::<f64>().unwrap() > 0.0, "{sps}");
+    }
 }

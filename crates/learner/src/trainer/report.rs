@@ -1,5 +1,5 @@
 //! The trainer's reporting window, once a second: `metrics.csv`, TensorBoard events, the
-//! Prometheus series and a `progress` log line.
+//! Prometheus counters and gauges and a `progress` log line.
 
 use std::io::Write;
 use std::path::Path;
@@ -9,20 +9,20 @@ use std::time::Instant;
 use super::shared::Shared;
 use crate::algorithm::LearnMetrics;
 use crate::error::{Result, io_err};
+use crate::telemetry::prometheus as prom;
 
-/// Metrics written once per reporting window: `metrics.csv`, TensorBoard events and the
-/// Prometheus gauges.
+/// Where a reporting window goes besides Prometheus: `metrics.csv` and TensorBoard events
+/// (the Prometheus series go to the current `metrics` recorder, see [`prom`]).
 #[derive(Debug)]
 pub(crate) struct Reporter {
     csv: std::fs::File,
     tb: crate::telemetry::tensorboard::EventWriter,
-    prom: crate::telemetry::prometheus::MetricsRegistry,
     pub(crate) last_time: Instant,
     pub(crate) last_steps: u64,
 }
 
 impl Reporter {
-    pub(crate) fn new(run_dir: &Path, prom: crate::telemetry::prometheus::MetricsRegistry) -> Result<Self> {
+    pub(crate) fn new(run_dir: &Path) -> Result<Self> {
         let path = run_dir.join("metrics.csv");
         let fresh = !path.exists();
         let mut csv =
@@ -33,7 +33,7 @@ impl Reporter {
         }
         let tb_dir = run_dir.join("tensorboard");
         let tb = crate::telemetry::tensorboard::EventWriter::create(&tb_dir).map_err(io_err(&tb_dir))?;
-        Ok(Self { csv, tb, prom, last_time: Instant::now(), last_steps: 0 })
+        Ok(Self { csv, tb, last_time: Instant::now(), last_steps: 0 })
     }
 }
 
@@ -51,9 +51,9 @@ pub(crate) fn report(
     let sps = (env_steps.saturating_sub(reporter.last_steps)) as f64 / dt.max(1e-9);
     reporter.last_time = Instant::now();
     reporter.last_steps = env_steps;
-    let (mean_ret, episodes) = {
+    let (mean_ret, episodes, accepted, trained, rejected) = {
         let st = shared.state();
-        (st.mean_recent_return(), st.episodes)
+        (st.mean_recent_return(), st.episodes, st.rollouts_accepted, st.rollouts_trained, st.rejected.clone())
     };
     let lag_mean = {
         let mut live = shared.live();
@@ -69,57 +69,35 @@ pub(crate) fn report(
     );
     let step = env_steps as i64;
     let scalars = [
-        ("charts/episodic_return", mean_ret),
-        ("charts/sps", sps),
-        ("charts/policy_lag", lag_mean),
-        ("charts/queue_depth", queue_len as f64),
-        ("charts/learning_rate", metrics.learning_rate),
-        ("losses/policy_loss", metrics.policy_loss),
-        ("losses/baseline_loss", metrics.baseline_loss),
-        ("losses/entropy", metrics.entropy),
-        ("losses/approx_kl", metrics.approx_kl),
-        ("losses/grad_norm", metrics.grad_norm),
-        ("losses/extra", metrics.extra),
+        ("charts/episodic_return", prom::EPISODIC_RETURN, mean_ret),
+        ("charts/sps", prom::SPS, sps),
+        ("charts/policy_lag", prom::POLICY_LAG_MEAN, lag_mean),
+        ("charts/queue_depth", prom::QUEUE_DEPTH, queue_len as f64),
+        ("charts/learning_rate", prom::LEARNING_RATE, metrics.learning_rate),
+        ("losses/policy_loss", prom::POLICY_LOSS, metrics.policy_loss),
+        ("losses/baseline_loss", prom::BASELINE_LOSS, metrics.baseline_loss),
+        ("losses/entropy", prom::ENTROPY, metrics.entropy),
+        ("losses/approx_kl", prom::APPROX_KL, metrics.approx_kl),
+        ("losses/grad_norm", prom::GRAD_NORM, metrics.grad_norm),
+        ("losses/extra", prom::EXTRA, metrics.extra),
     ];
-    for (tag, v) in scalars {
+    for (tag, series, v) in scalars {
         if v.is_finite() {
             let _ = reporter.tb.scalar(tag, step, v);
         }
-        let name = format!("herd_{}", tag.replace('/', "_"));
-        reporter.prom.gauge_set(&name, tag, &[], v);
+        metrics::gauge!(series.name).set(v);
     }
     let _ = reporter.tb.flush();
-    reporter.prom.gauge_set("herd_env_steps", "environment steps trained on", &[], env_steps as f64);
-    reporter.prom.gauge_set("herd_updates", "gradient updates applied", &[], updates as f64);
-    reporter.prom.gauge_set(
-        "herd_connected_actors",
-        "actors with an open rollout stream",
-        &[],
-        shared.connected.load(Ordering::Acquire) as f64,
-    );
-    let (accepted, trained, rejected) = {
-        let st = shared.state();
-        (st.rollouts_accepted, st.rollouts_trained, st.rejected.clone())
-    };
-    reporter.prom.gauge_set(
-        "herd_rollouts_accepted",
-        "rollouts accepted into the training queue",
-        &[],
-        accepted as f64,
-    );
-    reporter.prom.gauge_set(
-        "herd_rollouts_trained",
-        "rollouts the algorithm trained on",
-        &[],
-        trained as f64,
-    );
+    metrics::gauge!(prom::CONNECTED_ACTORS.name).set(shared.connected.load(Ordering::Acquire) as f64);
+    // The run's counters are absolute and survive resume: a resumed learner exports the true
+    // totals, not what it counted since it started.
+    metrics::counter!(prom::ENV_STEPS.name).absolute(env_steps);
+    metrics::counter!(prom::UPDATES.name).absolute(updates);
+    metrics::counter!(prom::EPISODES.name).absolute(episodes);
+    metrics::counter!(prom::ROLLOUTS_ACCEPTED.name).absolute(accepted);
+    metrics::counter!(prom::ROLLOUTS_TRAINED.name).absolute(trained);
     for (reason, n) in rejected {
-        reporter.prom.gauge_set(
-            "herd_rollouts_rejected",
-            "rollouts rejected or dropped, by reason",
-            &[("reason", &reason)],
-            n as f64,
-        );
+        metrics::counter!(prom::ROLLOUTS_REJECTED.name, "reason" => reason).absolute(n);
     }
     tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
 }
