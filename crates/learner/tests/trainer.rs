@@ -10,7 +10,6 @@ use herd_core::HerdRng;
 use herd_core::env::vec_env::VecEnv;
 use herd_core::rollout::random_rollout;
 use herd_learner::config::TrainConfig;
-use herd_learner::telemetry::prometheus::MetricsRegistry;
 use herd_learner::trainer::state::RunState;
 use herd_learner::trainer::{Progress, Publisher, Shared, Trainer, checkpoint};
 use herd_wire::pb;
@@ -37,9 +36,7 @@ fn setup(name: &str, overrides: &[&str]) -> Setup {
     let shared =
         Arc::new(Shared::new(&cfg.env_id, cfg.algo.name(), cfg.learner.max_policy_lag, state, Vec::new()));
     let (publisher, weights) = Publisher::new(pb::Weights::new(1, algo.actor_weights().unwrap()));
-    let trainer =
-        Trainer::new(algo, shared.clone(), publisher, cfg.clone(), run_dir.clone(), MetricsRegistry::new())
-            .unwrap();
+    let trainer = Trainer::new(algo, shared.clone(), publisher, cfg.clone(), run_dir.clone()).unwrap();
     Setup { trainer, shared, weights, run_dir, cfg }
 }
 

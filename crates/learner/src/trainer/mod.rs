@@ -407,7 +407,7 @@ mod tests {
             let mut rng = HerdRng::seed_from_u64(0);
             let progress: Vec<Progress> = (0..3)
                 .map(|seq| {
-                    let r = crate::test_support::random_rollout(&mut venv, 8, &mut rng, seq);
+                    let r = herd_core::rollout::random_rollout(&mut venv, 8, &mut rng, seq).unwrap();
                     trainer.on_rollout(r, 0).unwrap()
                 })
                 .collect();
