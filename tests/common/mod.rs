@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 use herd_wire::pb;
 
 /// The `herd` binary cargo built for these tests (they belong to herd-cli, its package).
-pub fn herd_bin() -> PathBuf {
+pub(crate) fn herd_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_herd"))
 }
 
 /// The `herd-learner` binary, which `cargo test --workspace` builds beside `herd` (it is
 /// herd-learner's, so `-p herd-cli` alone does not build it).
-pub fn learner_bin() -> PathBuf {
+pub(crate) fn learner_bin() -> PathBuf {
     let p = herd_bin().with_file_name("herd-learner");
     assert!(p.exists(), "{} is not built: run the tests with `cargo test --workspace`", p.display());
     p
@@ -26,7 +26,7 @@ pub fn learner_bin() -> PathBuf {
 /// The actor command: the `herd-actor` binary, which `cargo test --workspace` builds into the
 /// same directory; with `-p herd-cli` alone it is not built, and `herd actor` (the same
 /// `run_actor` code) stands in.
-pub fn actor_command() -> Command {
+pub(crate) fn actor_command() -> Command {
     let p = herd_bin().with_file_name("herd-actor");
     if p.exists() {
         Command::new(p)
@@ -38,7 +38,7 @@ pub fn actor_command() -> Command {
 }
 
 /// A fresh temporary directory.
-pub fn temp_dir(name: &str) -> PathBuf {
+pub(crate) fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("herd-it-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
@@ -46,12 +46,12 @@ pub fn temp_dir(name: &str) -> PathBuf {
 }
 
 /// A port that was free a moment ago (for a learner that must come back on the same address).
-pub fn free_port() -> u16 {
+pub(crate) fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// A child process killed (SIGKILL) when dropped.
-pub struct Proc(pub Child);
+pub(crate) struct Proc(pub Child);
 
 impl Drop for Proc {
     fn drop(&mut self) {
@@ -61,7 +61,7 @@ impl Drop for Proc {
 }
 
 impl Proc {
-    pub fn sigterm(&self) {
+    pub(crate) fn sigterm(&self) {
         // SAFETY: kill(2) on our child's pid.
         unsafe {
             libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
@@ -69,7 +69,7 @@ impl Proc {
     }
 
     /// Waits for exit, up to `timeout`.
-    pub fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+    pub(crate) fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
         let end = Instant::now() + timeout;
         while Instant::now() < end {
             if let Some(s) = self.0.try_wait().unwrap() {
@@ -82,7 +82,7 @@ impl Proc {
 }
 
 /// Starts a learner; returns it and its URL once it prints its address.
-pub fn start_learner(
+pub(crate) fn start_learner(
     config: &Path,
     run_dir: &Path,
     listen: &str,
@@ -108,7 +108,7 @@ pub fn start_learner(
 }
 
 /// Starts an actor against `url`.
-pub fn start_actor(url: &str, envs: &[(&str, &str)]) -> Proc {
+pub(crate) fn start_actor(url: &str, envs: &[(&str, &str)]) -> Proc {
     let mut cmd = actor_command();
     cmd.arg("--learner").arg(url);
     for (k, v) in envs {
@@ -118,12 +118,12 @@ pub fn start_actor(url: &str, envs: &[(&str, &str)]) -> Proc {
 }
 
 /// A single-threaded runtime for gRPC calls from a test.
-pub fn rt() -> tokio::runtime::Runtime {
+pub(crate) fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
 
 /// A client, retrying the connection until the learner accepts (readiness), up to 30 s.
-pub fn client(
+pub(crate) fn client(
     rt: &tokio::runtime::Runtime,
     url: &str,
 ) -> pb::learner_client::LearnerClient<tonic::transport::Channel> {
@@ -141,7 +141,7 @@ pub fn client(
 }
 
 /// The learner's status.
-pub fn status(
+pub(crate) fn status(
     rt: &tokio::runtime::Runtime,
     c: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
 ) -> pb::StatusResponse {
@@ -149,7 +149,7 @@ pub fn status(
 }
 
 /// Polls `cond` every 50 ms until it holds, failing after `timeout` with `what`.
-pub fn wait_for(timeout: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+pub(crate) fn wait_for(timeout: Duration, what: &str, mut cond: impl FnMut() -> bool) {
     let end = Instant::now() + timeout;
     while !cond() {
         assert!(Instant::now() < end, "timed out after {timeout:?} waiting for {what}");
@@ -158,12 +158,12 @@ pub fn wait_for(timeout: Duration, what: &str, mut cond: impl FnMut() -> bool) {
 }
 
 /// Writes a config file for tests: the CartPole preset with overrides appended as TOML.
-pub fn config(dir: &Path, extra: &str) -> PathBuf {
+pub(crate) fn config(dir: &Path, extra: &str) -> PathBuf {
     config_from(dir, "cartpole-impala", extra)
 }
 
 /// Writes a config file for tests: the preset `configs/<preset>.toml` with overrides (TOML).
-pub fn config_from(dir: &Path, preset: &str, extra: &str) -> PathBuf {
+pub(crate) fn config_from(dir: &Path, preset: &str, extra: &str) -> PathBuf {
     let path = format!("{}/../../configs/{preset}.toml", env!("CARGO_MANIFEST_DIR"));
     let base = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     let mut doc: toml::Table = toml::from_str(&base).unwrap();

@@ -9,20 +9,20 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 /// The repository root.
-pub fn repo() -> PathBuf {
+pub(crate) fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
 }
 
 /// Says why a test does not run. Written to stderr directly rather than with `eprintln!`, which
 /// the test harness captures and, for a passing test, never shows.
-pub fn skip(test: &str, why: &str) {
+pub(crate) fn skip(test: &str, why: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {why}");
 }
 
 /// Runs `cmd` to completion; `Ok` with its stdout when it exits 0, `Err` with everything it
 /// printed otherwise.
-pub fn try_run(cmd: &mut Command) -> Result<String, String> {
+pub(crate) fn try_run(cmd: &mut Command) -> Result<String, String> {
     let out = output(cmd);
     if out.status.success() {
         Ok(String::from_utf8_lossy(&out.stdout).into_owned())
@@ -37,7 +37,7 @@ pub fn try_run(cmd: &mut Command) -> Result<String, String> {
 }
 
 /// Runs `cmd`, failing the test with its output unless it exits 0; returns stdout.
-pub fn run(cmd: &mut Command) -> String {
+pub(crate) fn run(cmd: &mut Command) -> String {
     try_run(cmd).unwrap_or_else(|e| panic!("{e}"))
 }
 
@@ -46,24 +46,24 @@ fn output(cmd: &mut Command) -> Output {
 }
 
 /// Whether `cmd` runs and exits 0 (output discarded).
-pub fn succeeds(cmd: &mut Command) -> bool {
+pub(crate) fn succeeds(cmd: &mut Command) -> bool {
     cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success())
 }
 
 /// Whether we are root (network namespaces and `docker` need it here).
-pub fn is_root() -> bool {
+pub(crate) fn is_root() -> bool {
     // SAFETY: geteuid has no preconditions.
     unsafe { libc::geteuid() == 0 }
 }
 
 /// A name no other run of these tests uses at the same time: pid and clock.
-pub fn unique(prefix: &str) -> String {
+pub(crate) fn unique(prefix: &str) -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos();
     format!("{prefix}{}x{:x}", std::process::id(), nanos % 0x10000)
 }
 
 /// Polls `cond` every 100 ms until it returns `Some`, failing after `timeout` with `what`.
-pub fn wait_until<T>(timeout: Duration, what: &str, mut cond: impl FnMut() -> Option<T>) -> T {
+pub(crate) fn wait_until<T>(timeout: Duration, what: &str, mut cond: impl FnMut() -> Option<T>) -> T {
     let end = Instant::now() + timeout;
     loop {
         if let Some(v) = cond() {
@@ -78,7 +78,7 @@ pub fn wait_until<T>(timeout: Duration, what: &str, mut cond: impl FnMut() -> Op
 /// `scratch` image: `$HERD_STATIC_BIN_DIR` when set (`.ci/run` builds them before the tests),
 /// otherwise built here into `target/static` (a target directory of its own, so this nested
 /// cargo never waits on the lock of the `cargo test` that runs it).
-pub fn static_bin_dir() -> PathBuf {
+pub(crate) fn static_bin_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("HERD_STATIC_BIN_DIR") {
         let d = PathBuf::from(d);
         for b in ["herd", "herd-learner", "herd-actor"] {
@@ -107,7 +107,7 @@ pub fn static_bin_dir() -> PathBuf {
 
 /// `docker compose` (the plugin) where it exists, else `docker-compose` (Compose 1.x); `None`
 /// when neither runs.
-pub fn compose_command() -> Option<Vec<String>> {
+pub(crate) fn compose_command() -> Option<Vec<String>> {
     if succeeds(Command::new("docker").args(["compose", "version"])) {
         return Some(vec!["docker".into(), "compose".into()]);
     }
@@ -118,7 +118,7 @@ pub fn compose_command() -> Option<Vec<String>> {
 }
 
 /// `GET path` over plain HTTP/1.0; the body, or `None` when nothing answers.
-pub fn http_get(addr: &str, path: &str) -> Option<String> {
+pub(crate) fn http_get(addr: &str, path: &str) -> Option<String> {
     use std::io::{Read, Write};
     let mut s = std::net::TcpStream::connect(addr).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;

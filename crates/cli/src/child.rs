@@ -12,19 +12,19 @@ use anyhow::{Context, Result, bail};
 
 /// Children that are stopped together when dropped.
 #[derive(Debug, Default)]
-pub struct Children {
+pub(crate) struct Children {
     /// The children and whether each leads its own process group (signalled as a group).
     procs: Vec<(Child, bool)>,
 }
 
 impl Children {
     /// How long the children get to exit after SIGTERM before SIGKILL.
-    pub const GRACE: Duration = Duration::from_secs(10);
+    pub(crate) const GRACE: Duration = Duration::from_secs(10);
 
     /// Starts `cmd` as a child. With `own_group`, the child leads a new process group and is
     /// signalled with everything it started (a terminal's Ctrl-C then does not reach it: see
     /// [`InterruptGuard`]); otherwise it shares this process's group.
-    pub fn spawn(&mut self, cmd: &mut Command, own_group: bool, what: &str) -> Result<&mut Child> {
+    pub(crate) fn spawn(&mut self, cmd: &mut Command, own_group: bool, what: &str) -> Result<&mut Child> {
         if own_group {
             use std::os::unix::process::CommandExt;
             cmd.process_group(0);
@@ -36,13 +36,13 @@ impl Children {
     }
 
     /// The `i`-th child started.
-    pub fn get(&mut self, i: usize) -> &mut Child {
+    pub(crate) fn get(&mut self, i: usize) -> &mut Child {
         &mut self.procs[i].0
     }
 
     /// Waits for child `i` to exit, polling for an interrupt of this process
     /// ([`InterruptGuard`]), which is an error.
-    pub fn wait_interruptible(&mut self, i: usize) -> Result<ExitStatus> {
+    pub(crate) fn wait_interruptible(&mut self, i: usize) -> Result<ExitStatus> {
         loop {
             if let Some(status) = self.procs[i].0.try_wait()? {
                 return Ok(status);
@@ -97,13 +97,13 @@ extern "C" fn on_signal(_sig: libc::c_int) {
 /// alive (children in their own process group do not see a terminal's Ctrl-C, so this process
 /// must stop them); restores the old handlers on drop.
 #[derive(Debug)]
-pub struct InterruptGuard {
+pub(crate) struct InterruptGuard {
     previous: [(libc::c_int, libc::sighandler_t); 2],
 }
 
 impl InterruptGuard {
     /// Installs the handlers.
-    pub fn install() -> Self {
+    pub(crate) fn install() -> Self {
         INTERRUPTED.store(false, Ordering::SeqCst);
         let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
         // SAFETY: `on_signal` only stores to an atomic, which is async-signal-safe.

@@ -14,7 +14,7 @@ use rand::SeedableRng;
 
 /// `herd eval`'s arguments.
 #[derive(Debug, Args)]
-pub struct EvalArgs {
+pub(crate) struct EvalArgs {
     /// A run directory (its newest checkpoint) or a `policy.safetensors` file.
     pub path: PathBuf,
     /// Episodes to run.
@@ -29,7 +29,7 @@ pub struct EvalArgs {
 }
 
 /// Deterministic evaluation: mean ± std of the returns of `episodes` episodes.
-pub fn eval_main(args: EvalArgs) -> Result<(f64, f64)> {
+pub(crate) fn eval_main(args: EvalArgs) -> Result<(f64, f64)> {
     let (policy_file, config_file) = if args.path.is_dir() {
         let dir = checkpoint::list(&args.path)?
             .pop()
@@ -55,7 +55,7 @@ pub fn eval_main(args: EvalArgs) -> Result<(f64, f64)> {
 }
 
 /// Returns of `episodes` deterministic episodes (one environment per episode, stepped together).
-pub fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) -> Result<Vec<f64>> {
+pub(crate) fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) -> Result<Vec<f64>> {
     let mut venv = VecEnv::make(env_id, episodes.max(1), seed, 1)?;
     if venv.obs_dim() != policy.obs_dim() {
         bail!("the policy expects {} observation values, {env_id} has {}", policy.obs_dim(), venv.obs_dim());

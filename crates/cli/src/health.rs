@@ -15,7 +15,7 @@ use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 /// `herd health`'s arguments.
 #[derive(Debug, clap::Args)]
-pub struct HealthArgs {
+pub(crate) struct HealthArgs {
     /// The learner's URL (https:// with --tls-ca).
     #[arg(long, env = "HERD_HEALTH_ADDR", default_value = "http://127.0.0.1:50051")]
     pub addr: String,
@@ -35,7 +35,7 @@ pub struct HealthArgs {
 }
 
 /// Asks the learner at `args.addr` for its serving status; `Ok` only for `SERVING`.
-pub fn check(args: &HealthArgs) -> Result<()> {
+pub(crate) fn check(args: &HealthArgs) -> Result<()> {
     let timeout = Duration::try_from_secs_f64(args.timeout_seconds)
         .with_context(|| format!("--timeout-seconds {}: not a duration", args.timeout_seconds))?;
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -69,7 +69,7 @@ pub fn check(args: &HealthArgs) -> Result<()> {
 
 /// Runs the check and returns the process exit code: 0 when `SERVING`, 1 otherwise (the
 /// reason on stderr, the verdict on stdout).
-pub fn health_main(args: &HealthArgs) -> i32 {
+pub(crate) fn health_main(args: &HealthArgs) -> i32 {
     let what = if args.service.is_empty() { String::new() } else { format!(" ({})", args.service) };
     match check(args) {
         Ok(()) => {

@@ -6,7 +6,7 @@ use herd_wire::{ConnectOptions, pb};
 
 /// `herd status`'s arguments.
 #[derive(Debug, Args)]
-pub struct StatusArgs {
+pub(crate) struct StatusArgs {
     /// The learner's URL, e.g. http://127.0.0.1:50051.
     pub url: String,
     /// Print JSON.
@@ -18,7 +18,7 @@ pub struct StatusArgs {
 }
 
 /// Prints a running learner's `Status`.
-pub fn status_main(args: StatusArgs) -> Result<()> {
+pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let opts = ConnectOptions {
         url: args.url.clone(),

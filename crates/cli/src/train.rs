@@ -17,7 +17,7 @@ use crate::child::Children;
 
 /// `herd train`'s arguments.
 #[derive(Debug, Args)]
-pub struct TrainArgs {
+pub(crate) struct TrainArgs {
     /// The TOML training config.
     #[arg(default_value = "configs/cartpole-impala.toml")]
     pub config: PathBuf,
@@ -36,7 +36,7 @@ pub struct TrainArgs {
 }
 
 /// `herd train`: a learner and N actors as separate processes on loopback.
-pub fn train_main(args: TrainArgs) -> Result<Summary> {
+pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
     let cfg = TrainConfig::load(&args.config, &args.set)?;
     let run_dir = args.run_dir.clone().unwrap_or_else(|| {
         let now = std::time::SystemTime::now()

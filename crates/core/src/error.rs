@@ -4,6 +4,10 @@
 use thiserror::Error;
 
 /// Everything herd-core can fail with.
+///
+/// The fields of each variant are what its message prints (the environment or operation, the
+/// values involved), so they are not documented one by one.
+#[allow(missing_docs)]
 #[derive(Debug, Error)]
 pub enum HerdError {
     /// `make` was asked for an environment id that is not registered.

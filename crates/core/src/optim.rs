@@ -31,12 +31,35 @@ pub const OPTIMIZER_FORMAT_VERSION: u32 = 1;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum OptimizerKind {
-    /// Adam with optional L2 weight decay.
-    Adam { beta1: f64, beta2: f64, eps: f64, weight_decay: f64 },
-    /// AdamW: Adam with decoupled weight decay.
-    AdamW { beta1: f64, beta2: f64, eps: f64, weight_decay: f64 },
+    /// Adam with optional L2 weight decay (Kingma & Ba 2015).
+    Adam {
+        /// Decay of the first-moment estimate (β₁).
+        beta1: f64,
+        /// Decay of the second-moment estimate (β₂).
+        beta2: f64,
+        /// Added to the root of the second moment (ε).
+        eps: f64,
+        /// L2 penalty added to the gradient.
+        weight_decay: f64,
+    },
+    /// AdamW: Adam with decoupled weight decay (Loshchilov & Hutter 2019).
+    AdamW {
+        /// Decay of the first-moment estimate (β₁).
+        beta1: f64,
+        /// Decay of the second-moment estimate (β₂).
+        beta2: f64,
+        /// Added to the root of the second moment (ε).
+        eps: f64,
+        /// Decay applied to the parameters directly, scaled by the learning rate.
+        weight_decay: f64,
+    },
     /// RMSProp without momentum.
-    RmsProp { alpha: f64, eps: f64 },
+    RmsProp {
+        /// Decay of the squared-gradient average (α).
+        alpha: f64,
+        /// Added to the root of the average (ε).
+        eps: f64,
+    },
 }
 
 impl OptimizerKind {
@@ -327,7 +350,10 @@ pub enum LrSchedule {
     Constant,
     /// Linear from the base rate to `final_fraction × base` at the end of training (CleanRL's
     /// `anneal_lr` is `final_fraction = 0`).
-    Linear { final_fraction: f64 },
+    Linear {
+        /// The rate at the end, as a fraction of the base rate.
+        final_fraction: f64,
+    },
 }
 
 impl LrSchedule {

@@ -9,13 +9,19 @@ use crate::{HerdRng, Result};
 /// only from a wire message that passed every check (shapes, finite values, action range).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rollout {
+    /// The actor that collected it (issued at `Join`).
     pub actor_id: u64,
+    /// The actor's count of rollouts sent, from 0.
     pub sequence: u64,
+    /// Version of the weights that chose the actions (the behaviour policy μ).
     pub policy_version: u64,
+    /// Steps T.
     pub t: usize,
+    /// Environments B.
     pub b: usize,
     /// `[(t+1) × b × o]`, the last row the bootstrap observations.
     pub obs: Vec<f32>,
+    /// `[t × b]` indices or `[t × b × a]` components.
     pub actions: RolloutActions,
     /// `[t × b]` log μ(a|x).
     pub behaviour_log_probs: Vec<f32>,

@@ -9,9 +9,19 @@ use serde::{Deserialize, Serialize};
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Space {
     /// `{0, 1, …, n−1}`.
-    Discrete { n: usize },
+    Discrete {
+        /// The number of actions (≥ 1).
+        n: usize,
+    },
     /// A float32 box; `low` and `high` hold one bound per component (row-major over `shape`).
-    Box { low: Vec<f32>, high: Vec<f32>, shape: Vec<usize> },
+    Box {
+        /// Lower bounds, one per component (may be −∞).
+        low: Vec<f32>,
+        /// Upper bounds, one per component (may be +∞).
+        high: Vec<f32>,
+        /// The box's shape; its product is the number of components.
+        shape: Vec<usize>,
+    },
 }
 
 impl Space {

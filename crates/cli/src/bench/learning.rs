@@ -25,12 +25,12 @@ use serde_json::json;
 
 #[cfg(test)]
 use super::stats::quantile_sorted;
-pub use super::stats::{BootstrapParams, iqm, median, stratified_bootstrap_ci};
+pub(crate) use super::stats::{BootstrapParams, iqm, median, stratified_bootstrap_ci};
 use crate::child::{Children, InterruptGuard};
 
 /// What to run.
 #[derive(Debug, Clone)]
-pub struct LearningOptions {
+pub(crate) struct LearningOptions {
     /// Seeds per preset: 1..=seeds (the issue asks for 5).
     pub seeds: u64,
     /// Preset file stems in `configs_dir`; empty: every `*.toml` there.
@@ -47,7 +47,7 @@ impl Default for LearningOptions {
 
 /// One `herd train` run: what its summary says, or why there is none.
 #[derive(Debug, Clone)]
-pub struct RunResult {
+pub(crate) struct RunResult {
     pub seed: u64,
     /// The run's summary; `Err` holds why the run failed.
     pub summary: std::result::Result<Summary, String>,
@@ -57,7 +57,7 @@ pub struct RunResult {
 
 /// One preset's figures over its seeds.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PresetSummary {
+pub(crate) struct PresetSummary {
     pub seeds: usize,
     pub solved: usize,
     pub failed: usize,
@@ -74,7 +74,7 @@ pub struct PresetSummary {
 }
 
 /// Aggregates one preset's runs (pure: no processes, no files).
-pub fn summarize(runs: &[RunResult], params: &BootstrapParams) -> PresetSummary {
+pub(crate) fn summarize(runs: &[RunResult], params: &BootstrapParams) -> PresetSummary {
     let ok: Vec<&Summary> = runs.iter().filter_map(|r| r.summary.as_ref().ok()).collect();
     let solved_s: Vec<f64> = ok.iter().filter_map(|s| s.solved_at_seconds).collect();
     let solved_n: Vec<f64> = ok.iter().filter_map(|s| s.solved_at_env_steps.map(|n| n as f64)).collect();
@@ -97,7 +97,7 @@ pub fn summarize(runs: &[RunResult], params: &BootstrapParams) -> PresetSummary 
 }
 
 /// The presets to run: `(stem, path)`, sorted by stem.
-pub fn list_presets(dir: &Path, wanted: &[String]) -> Result<Vec<(String, PathBuf)>> {
+pub(crate) fn list_presets(dir: &Path, wanted: &[String]) -> Result<Vec<(String, PathBuf)>> {
     if !wanted.is_empty() {
         return wanted
             .iter()
@@ -217,7 +217,7 @@ fn fmt_ci(v: Option<f64>, ci: Option<(f64, f64)>, digits: usize) -> String {
 /// Runs every preset over its seeds and prints JSON lines (`json`) or a progress line per run
 /// and a table at the end. Returns the per-preset figures; fails after printing everything if
 /// any run failed, and at once if interrupted.
-pub fn bench_learning(opts: &LearningOptions, json: bool) -> Result<Vec<(String, PresetSummary)>> {
+pub(crate) fn bench_learning(opts: &LearningOptions, json: bool) -> Result<Vec<(String, PresetSummary)>> {
     anyhow::ensure!(opts.seeds >= 1, "--seeds must be at least 1");
     let presets = list_presets(&opts.configs_dir, &opts.presets)?;
     let exe = std::env::current_exe().context("locating the herd executable")?;

@@ -20,7 +20,7 @@ use serde_json::json;
 
 /// How long and how often to measure.
 #[derive(Debug, Clone)]
-pub struct BenchOptions {
+pub(crate) struct BenchOptions {
     /// Seconds per repeat.
     pub repeat_seconds: f64,
     /// Number of repeats (the median is reported).
@@ -33,7 +33,7 @@ pub struct BenchOptions {
 
 /// One result.
 #[derive(Debug, Clone)]
-pub struct Measurement {
+pub(crate) struct Measurement {
     pub suite: &'static str,
     pub name: String,
     pub params: serde_json::Value,
@@ -109,7 +109,7 @@ fn time_per_call(opts: &BenchOptions, mut f: impl FnMut() -> Result<()>) -> Resu
 }
 
 /// Runs one suite (`envs`, `advantage`, `policy`) and prints its measurements as they come.
-pub fn run_suite(suite: &str, opts: &BenchOptions) -> Result<Vec<Measurement>> {
+pub(crate) fn run_suite(suite: &str, opts: &BenchOptions) -> Result<Vec<Measurement>> {
     let mut out = Vec::new();
     let mut emit = |m: Measurement| {
         m.print(opts.json);

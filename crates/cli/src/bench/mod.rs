@@ -2,8 +2,8 @@
 //! maths, policy, end to end) and the learning benchmark over seeds ([`learning`], with its
 //! statistics in [`stats`]).
 
-pub mod learning;
-pub mod micro;
-pub mod stats;
+pub(crate) mod learning;
+pub(crate) mod micro;
+pub(crate) mod stats;
 
-pub use micro::{BenchOptions, run_suite};
+pub(crate) use micro::{BenchOptions, run_suite};

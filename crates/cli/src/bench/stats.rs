@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 
 /// The percentile bootstrap's settings.
 #[derive(Debug, Clone, Copy)]
-pub struct BootstrapParams {
+pub(crate) struct BootstrapParams {
     /// Number of resamples (rliable's default is 2000; Agarwal et al. 2021, section 4).
     pub resamples: usize,
     /// Two-sided coverage of the interval.
@@ -24,7 +24,7 @@ impl Default for BootstrapParams {
 /// Interquartile mean: the mean of the values left after discarding the lowest and highest
 /// `floor(n / 4)` (Agarwal et al. 2021; rliable's `iqm` is `scipy.stats.trim_mean(x, 0.25)`,
 /// which trims `int(0.25 * n)` from each end). `None` for no values.
-pub fn iqm(values: &[f64]) -> Option<f64> {
+pub(crate) fn iqm(values: &[f64]) -> Option<f64> {
     if values.is_empty() {
         return None;
     }
@@ -36,7 +36,7 @@ pub fn iqm(values: &[f64]) -> Option<f64> {
 }
 
 /// Median (the mean of the two middle values for even n). `None` for no values.
-pub fn median(values: &[f64]) -> Option<f64> {
+pub(crate) fn median(values: &[f64]) -> Option<f64> {
     if values.is_empty() {
         return None;
     }
@@ -59,7 +59,7 @@ pub(crate) fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 /// draws, with replacement, as many runs from each stratum (task) as it holds, and applies
 /// `statistic` to all the drawn runs together (Agarwal et al. 2021, section 4; a single
 /// stratum is the ordinary bootstrap over seeds). `None` when there are no runs.
-pub fn stratified_bootstrap_ci(
+pub(crate) fn stratified_bootstrap_ci(
     strata: &[&[f64]],
     statistic: impl Fn(&[f64]) -> Option<f64>,
     params: &BootstrapParams,

@@ -39,10 +39,15 @@ pub fn spec(id: &str) -> Result<&'static EnvSpec> {
 /// that vectorised stepping is statically dispatched and inlined.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub enum ClassicEnv {
+    /// `CartPole-v1`'s dynamics.
     CartPole(CartPole),
+    /// `Acrobot-v1`'s dynamics.
     Acrobot(Acrobot),
+    /// `MountainCar-v0`'s dynamics.
     MountainCar(MountainCar),
+    /// `MountainCarContinuous-v0`'s dynamics.
     MountainCarContinuous(MountainCarContinuous),
+    /// `Pendulum-v1`'s dynamics.
     Pendulum(Pendulum),
 }
 

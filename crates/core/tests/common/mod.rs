@@ -16,13 +16,13 @@
 use std::path::PathBuf;
 
 /// Absolute tolerance for V-trace, GAE and PPO (the reference README's suggestion).
-pub const ABS_TOL: f64 = 1e-9;
+pub(crate) const ABS_TOL: f64 = 1e-9;
 /// Relative tolerance, always used together with [`ABS_TOL`].
-pub const REL_TOL: f64 = 1e-9;
+pub(crate) const REL_TOL: f64 = 1e-9;
 
 /// The directory holding the reference JSON files: `$HERD_REFERENCE_DIR` when set, else the
 /// repository's `reference/`.
-pub fn reference_dir() -> PathBuf {
+pub(crate) fn reference_dir() -> PathBuf {
     match std::env::var_os("HERD_REFERENCE_DIR") {
         Some(dir) => PathBuf::from(dir),
         // CARGO_MANIFEST_DIR is crates/core; the repository root is two levels up.
@@ -31,7 +31,7 @@ pub fn reference_dir() -> PathBuf {
 }
 
 /// Reads and parses one reference file, panicking with the path if it is missing.
-pub fn load(file: &str) -> serde_json::Value {
+pub(crate) fn load(file: &str) -> serde_json::Value {
     let path = reference_dir().join(file);
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
         panic!("reference file {} is missing or unreadable ({e}); set HERD_REFERENCE_DIR", path.display())
@@ -40,12 +40,12 @@ pub fn load(file: &str) -> serde_json::Value {
 }
 
 /// `|got − want| ≤ ABS_TOL + REL_TOL·|want|`.
-pub fn close(got: f64, want: f64) -> bool {
+pub(crate) fn close(got: f64, want: f64) -> bool {
     (got - want).abs() <= ABS_TOL + REL_TOL * want.abs()
 }
 
 /// A JSON array of numbers as `Vec<f64>` (`null` becomes NaN).
-pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
+pub(crate) fn f64s(v: &serde_json::Value) -> Vec<f64> {
     v.as_array()
         .unwrap_or_else(|| panic!("expected an array, got {v}"))
         .iter()
@@ -54,7 +54,7 @@ pub fn f64s(v: &serde_json::Value) -> Vec<f64> {
 }
 
 /// A JSON array of arrays of numbers, flattened row-major, with its row count.
-pub fn f64s_2d(v: &serde_json::Value) -> (Vec<f64>, usize) {
+pub(crate) fn f64s_2d(v: &serde_json::Value) -> (Vec<f64>, usize) {
     let rows = v.as_array().unwrap_or_else(|| panic!("expected an array of rows, got {v}"));
     let mut out = Vec::new();
     for r in rows {
@@ -64,7 +64,7 @@ pub fn f64s_2d(v: &serde_json::Value) -> (Vec<f64>, usize) {
 }
 
 /// A JSON array of booleans.
-pub fn bools(v: &serde_json::Value) -> Vec<bool> {
+pub(crate) fn bools(v: &serde_json::Value) -> Vec<bool> {
     v.as_array()
         .unwrap_or_else(|| panic!("expected an array, got {v}"))
         .iter()
@@ -73,7 +73,7 @@ pub fn bools(v: &serde_json::Value) -> Vec<bool> {
 }
 
 /// A JSON array of arrays of booleans, flattened row-major.
-pub fn bools_2d(v: &serde_json::Value) -> Vec<bool> {
+pub(crate) fn bools_2d(v: &serde_json::Value) -> Vec<bool> {
     v.as_array()
         .unwrap_or_else(|| panic!("expected an array of rows, got {v}"))
         .iter()
@@ -82,7 +82,7 @@ pub fn bools_2d(v: &serde_json::Value) -> Vec<bool> {
 }
 
 /// The list of cases in a reference file: either the top-level array or its `"cases"` field.
-pub fn cases(doc: &serde_json::Value) -> &Vec<serde_json::Value> {
+pub(crate) fn cases(doc: &serde_json::Value) -> &Vec<serde_json::Value> {
     doc.get("cases")
         .and_then(|c| c.as_array())
         .or_else(|| doc.as_array())
@@ -90,7 +90,7 @@ pub fn cases(doc: &serde_json::Value) -> &Vec<serde_json::Value> {
 }
 
 /// Fails with every mismatch listed, or passes when there are none.
-pub fn report(failures: &[String], checked: usize) {
+pub(crate) fn report(failures: &[String], checked: usize) {
     assert!(
         failures.is_empty(),
         "{} mismatches over {checked} cases:\n{}",

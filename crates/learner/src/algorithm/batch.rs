@@ -8,7 +8,9 @@ use crate::error::{LearnerError, Result};
 /// `k` rollouts of the same T as one `[T × B]` batch (B = Σ b).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Batch {
+    /// Steps T (every rollout's).
     pub t: usize,
+    /// Columns B: the rollouts' environments side by side.
     pub b: usize,
     /// `[(T+1) × B × O]`, the last row the bootstrap observations.
     pub obs: Vec<f32>,

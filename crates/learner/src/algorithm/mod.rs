@@ -34,10 +34,17 @@ pub use hints::{ActorHints, ApeX};
 /// the TD loss (dqn, sac critics); the policy loss is the actor's (sac) or the surrogate's.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LearnMetrics {
+    /// The policy's loss: the policy-gradient or surrogate term (impala, ppo), the actor's
+    /// (sac).
     pub policy_loss: f64,
+    /// The value-side loss: the V-trace/GAE baseline loss (impala, ppo) or the TD loss (dqn,
+    /// sac critics).
     pub baseline_loss: f64,
+    /// Mean entropy of the policy over the batch (nats).
     pub entropy: f64,
+    /// Global gradient norm before clipping.
     pub grad_norm: f64,
+    /// The learning rate of the update.
     pub learning_rate: f64,
     /// Mean importance ratio π/μ before clipping (impala, async ppo).
     pub mean_rho: f64,

@@ -27,6 +27,7 @@ pub struct RunState {
     pub recent_returns: VecDeque<f64>,
     /// When the mean of the recent returns first reached the threshold.
     pub solved_at_env_steps: Option<u64>,
+    /// … and in training seconds.
     pub solved_at_seconds: Option<f64>,
     /// Training seconds before the current process started (summed over resumes).
     pub wall_seconds_before: f64,
@@ -76,12 +77,19 @@ impl RunState {
 /// Figures that are live only (not checkpointed).
 #[derive(Debug, Clone, Default)]
 pub struct LiveStats {
+    /// Environment steps per second over the last reporting window.
     pub sps: f64,
+    /// Actors with an open rollout stream.
     pub connected_actors: u32,
+    /// Rollouts waiting in the trainer's queue.
     pub queue_depth: u32,
+    /// Sum of the policy lags of the rollouts trained since the last report.
     pub lag_sum: f64,
+    /// How many rollouts [`LiveStats::lag_sum`] sums over.
     pub lag_count: u64,
+    /// The largest policy lag seen.
     pub lag_max: u64,
+    /// The metrics of the newest update.
     pub last: crate::algorithm::LearnMetrics,
 }
 
