@@ -7,10 +7,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use herd_core::env::GymEnv;
-use herd_core::env::vec_env::{Actions, VecEnv, VecEnvSnapshot};
+use herd_core::env::vec_env::{VecEnv, VecEnvSnapshot};
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
 use herd_core::policy::{ActBatch, Behaviour, Exploration, random_actions};
-use herd_core::rollout::{Rollout, RolloutActions};
+use herd_core::rollout::Rollout;
 use herd_core::{HerdRng, Space};
 use herd_wire::{pb, rollout_to_wire};
 use rand::SeedableRng;
@@ -71,34 +71,13 @@ pub(crate) fn stepping_loop(
     let mut version = first.version;
     let mut floor = first.exploration_floor;
     let continuous = space.is_continuous();
-    let a_dim = space.flat_dim();
     let n_logits = match space {
         Space::Discrete { n } => n,
         Space::Box { .. } => 0,
     };
     let mut act = ActBatch::default();
     // One set of buffers, cleared for each unroll (no allocation per rollout once warm).
-    let mut r = Rollout {
-        actor_id: join.actor_id,
-        sequence,
-        policy_version: 0,
-        t,
-        b,
-        obs: Vec::with_capacity((t + 1) * b * o),
-        actions: if continuous {
-            RolloutActions::Continuous(Vec::with_capacity(t * b * a_dim))
-        } else {
-            RolloutActions::Discrete(Vec::with_capacity(t * b))
-        },
-        behaviour_log_probs: Vec::with_capacity(t * b),
-        behaviour_logits: Vec::with_capacity(t * b * n_logits),
-        rewards: Vec::with_capacity(t * b),
-        terminated: Vec::with_capacity(t * b),
-        truncated: Vec::with_capacity(t * b),
-        truncated_final_obs: Vec::new(),
-        episodes: Vec::new(),
-        actor_state: Vec::new(),
-    };
+    let mut r = Rollout { actor_id: join.actor_id, sequence, ..Rollout::with_capacity(t, b, o, &space) };
     let mut first_unroll = true;
     // Rollouts sent with the current weights version (on-policy waiting).
     let mut sent_this_version = 0u32;
@@ -147,18 +126,7 @@ pub(crate) fn stepping_loop(
         let epsilon = join.epsilon.max(floor);
         r.policy_version = version;
         r.sequence = sequence;
-        r.obs.clear();
-        match &mut r.actions {
-            RolloutActions::Discrete(a) => a.clear(),
-            RolloutActions::Continuous(a) => a.clear(),
-        }
-        r.behaviour_log_probs.clear();
-        r.behaviour_logits.clear();
-        r.rewards.clear();
-        r.terminated.clear();
-        r.truncated.clear();
-        r.truncated_final_obs.clear();
-        r.episodes.clear();
+        r.clear();
         for _ in 0..t {
             r.obs.extend_from_slice(venv.obs());
             let noise = match &mut pink {
@@ -171,7 +139,6 @@ pub(crate) fn stepping_loop(
             } else {
                 policy.act(venv.obs(), &Exploration::Explore { epsilon, noise }, &mut rng, &mut act)?;
             }
-            r.behaviour_log_probs.extend_from_slice(&act.log_probs);
             if matches!(policy, Behaviour::ActorCritic(_)) && !continuous {
                 if act.head.len() == b * n_logits {
                     r.behaviour_logits.extend_from_slice(&act.head);
@@ -180,28 +147,7 @@ pub(crate) fn stepping_loop(
                     r.behaviour_logits.extend(std::iter::repeat_n(0.0, b * n_logits));
                 }
             }
-            match &mut r.actions {
-                RolloutActions::Discrete(a) => {
-                    a.extend_from_slice(&act.discrete);
-                    venv.step(Actions::Discrete(&act.discrete))?;
-                }
-                RolloutActions::Continuous(a) => {
-                    a.extend_from_slice(&act.continuous);
-                    venv.step(Actions::Continuous(&act.continuous))?;
-                }
-            }
-            r.rewards.extend_from_slice(venv.rewards());
-            r.terminated.extend_from_slice(venv.terminated());
-            r.truncated.extend_from_slice(venv.truncated());
-            for i in 0..b {
-                if venv.truncated()[i]
-                    && !venv.terminated()[i]
-                    && let Some(f) = venv.final_obs(i)
-                {
-                    r.truncated_final_obs.extend_from_slice(f);
-                }
-            }
-            r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
+            r.step(&mut venv, &act)?;
         }
         r.obs.extend_from_slice(venv.obs());
         sequence += 1;

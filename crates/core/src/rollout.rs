@@ -3,7 +3,7 @@
 
 use crate::env::vec_env::{Actions, VecEnv};
 use crate::policy::{ActBatch, random_actions};
-use crate::{HerdRng, Result};
+use crate::{HerdRng, Result, Space};
 
 /// A rollout. Time-major; `b` environments, `t` steps, `o` = obs_dim. The learner builds one
 /// only from a wire message that passed every check (shapes, finite values, action range).
@@ -52,6 +52,84 @@ pub enum RolloutActions {
 }
 
 impl Rollout {
+    /// An empty rollout for `t` steps of `b` environments of `space`, its buffers sized for a
+    /// whole unroll (an actor fills and reuses one, so stepping allocates nothing).
+    pub fn with_capacity(t: usize, b: usize, obs_dim: usize, space: &Space) -> Self {
+        let n_logits = match space {
+            Space::Discrete { n } => *n,
+            Space::Box { .. } => 0,
+        };
+        Rollout {
+            actor_id: 0,
+            sequence: 0,
+            policy_version: 0,
+            t,
+            b,
+            obs: Vec::with_capacity((t + 1) * b * obs_dim),
+            actions: if space.is_continuous() {
+                RolloutActions::Continuous(Vec::with_capacity(t * b * space.flat_dim()))
+            } else {
+                RolloutActions::Discrete(Vec::with_capacity(t * b))
+            },
+            behaviour_log_probs: Vec::with_capacity(t * b),
+            behaviour_logits: Vec::with_capacity(t * b * n_logits),
+            rewards: Vec::with_capacity(t * b),
+            terminated: Vec::with_capacity(t * b),
+            truncated: Vec::with_capacity(t * b),
+            truncated_final_obs: Vec::new(),
+            episodes: Vec::new(),
+            actor_state: Vec::new(),
+        }
+    }
+
+    /// Empties every buffer for the next unroll, keeping their capacity.
+    pub fn clear(&mut self) {
+        self.obs.clear();
+        match &mut self.actions {
+            RolloutActions::Discrete(a) => a.clear(),
+            RolloutActions::Continuous(a) => a.clear(),
+        }
+        self.behaviour_log_probs.clear();
+        self.behaviour_logits.clear();
+        self.rewards.clear();
+        self.terminated.clear();
+        self.truncated.clear();
+        self.truncated_final_obs.clear();
+        self.episodes.clear();
+    }
+
+    /// Steps `venv` with the actions in `act` and records the step: the actions, their
+    /// behaviour log-probabilities, the rewards and flags, the final observations of the steps
+    /// truncated and not terminated, and the episodes completed. The observations the actions
+    /// were chosen from are the caller's to record (`obs` before each step, and once more after
+    /// the last: the bootstrap row), as are the behaviour logits.
+    pub fn step(&mut self, venv: &mut VecEnv, act: &ActBatch) -> Result<()> {
+        self.behaviour_log_probs.extend_from_slice(&act.log_probs);
+        match &mut self.actions {
+            RolloutActions::Discrete(a) => {
+                a.extend_from_slice(&act.discrete);
+                venv.step(Actions::Discrete(&act.discrete))?;
+            }
+            RolloutActions::Continuous(a) => {
+                a.extend_from_slice(&act.continuous);
+                venv.step(Actions::Continuous(&act.continuous))?;
+            }
+        }
+        self.rewards.extend_from_slice(venv.rewards());
+        self.terminated.extend_from_slice(venv.terminated());
+        self.truncated.extend_from_slice(venv.truncated());
+        for i in 0..venv.num_envs() {
+            if venv.truncated()[i]
+                && !venv.terminated()[i]
+                && let Some(f) = venv.final_obs(i)
+            {
+                self.truncated_final_obs.extend_from_slice(f);
+            }
+        }
+        self.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
+        Ok(())
+    }
+
     /// Transitions in the rollout (`t × b`).
     pub fn env_steps(&self) -> u64 {
         (self.t * self.b) as u64
@@ -62,57 +140,14 @@ impl Rollout {
 /// policy version 1 (what an actor in its replay warm-up sends; benchmarks and tests use it
 /// for valid rollouts without a policy).
 pub fn random_rollout(venv: &mut VecEnv, t: usize, rng: &mut HerdRng, seq: u64) -> Result<Rollout> {
-    let b = venv.num_envs();
+    let (b, o) = (venv.num_envs(), venv.obs_dim());
     let space = venv.action_space().clone();
-    let continuous = space.is_continuous();
     let mut act = ActBatch::default();
-    let mut r = Rollout {
-        actor_id: 0,
-        sequence: seq,
-        policy_version: 1,
-        t,
-        b,
-        obs: Vec::new(),
-        actions: if continuous {
-            RolloutActions::Continuous(vec![])
-        } else {
-            RolloutActions::Discrete(vec![])
-        },
-        behaviour_log_probs: vec![],
-        behaviour_logits: vec![],
-        rewards: vec![],
-        terminated: vec![],
-        truncated: vec![],
-        truncated_final_obs: vec![],
-        episodes: vec![],
-        actor_state: vec![],
-    };
+    let mut r = Rollout { sequence: seq, policy_version: 1, ..Rollout::with_capacity(t, b, o, &space) };
     for _ in 0..t {
         r.obs.extend_from_slice(venv.obs());
         random_actions(&space, b, rng, None, &mut act)?;
-        r.behaviour_log_probs.extend_from_slice(&act.log_probs);
-        match &mut r.actions {
-            RolloutActions::Discrete(a) => {
-                a.extend_from_slice(&act.discrete);
-                venv.step(Actions::Discrete(&act.discrete))?;
-            }
-            RolloutActions::Continuous(a) => {
-                a.extend_from_slice(&act.continuous);
-                venv.step(Actions::Continuous(&act.continuous))?;
-            }
-        }
-        r.rewards.extend_from_slice(venv.rewards());
-        r.terminated.extend_from_slice(venv.terminated());
-        r.truncated.extend_from_slice(venv.truncated());
-        for i in 0..b {
-            if venv.truncated()[i]
-                && !venv.terminated()[i]
-                && let Some(f) = venv.final_obs(i)
-            {
-                r.truncated_final_obs.extend_from_slice(f);
-            }
-        }
-        r.episodes.extend(venv.completed_episodes().iter().map(|e| (e.episode_return, e.length)));
+        r.step(venv, &act)?;
     }
     r.obs.extend_from_slice(venv.obs());
     Ok(r)
