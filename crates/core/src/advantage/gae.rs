@@ -7,6 +7,7 @@
 
 use num_traits::Float;
 
+use super::simd::{self, ColumnPass, lanes};
 use crate::{HerdError, Result};
 
 const OP: &str = "gae";
@@ -97,7 +98,8 @@ pub fn gae<F: Float>(input: &GaeInput<'_, F>, params: &GaeParams, out: &mut GaeO
     if n == 0 {
         return Ok(());
     }
-    simd_dispatch(input, Coeffs { gamma, gl }, &mut out.advantages, &mut out.returns);
+    let pass = Pass { x: input, c: Coeffs { gamma, gl } };
+    simd::run::<_, WIDE>(&pass, &mut out.advantages, &mut out.returns);
     Ok(())
 }
 
@@ -115,93 +117,65 @@ struct Coeffs<F> {
     gl: F,
 }
 
-/// Columns per block of the backward pass: one AVX2 register of f32 (two SSE ones).
-const LANES: usize = 8;
-/// Columns per block where the batch is wide: several independent recurrences in flight hide
-/// the latency of each, and a block reads whole cache lines of every row.
+/// Columns per block where the batch is wide (see [`simd::run`]).
 const WIDE: usize = 32;
 
-/// Runs [`kernel`] compiled for AVX2 where the CPU has it, else for the baseline target.
-/// AVX2 doubles the vector width over x86-64's baseline SSE2; no FMA is enabled, so both
-/// paths round every operation identically and give bit-identical results.
-fn simd_dispatch<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: `kernel_avx2` only requires AVX2, and the CPU has it (checked just above).
-        unsafe { kernel_avx2(x, c, adv, ret) };
-        return;
-    }
-    kernel(x, c, adv, ret);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn kernel_avx2<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
-    kernel(x, c, adv, ret);
-}
-
-/// The whole computation on shape-checked, non-empty buffers.
-#[inline(always)]
-fn kernel<F: Float>(x: &GaeInput<'_, F>, c: Coeffs<F>, adv: &mut [F], ret: &mut [F]) {
-    // First, in one contiguous pass that vectorises, turn the flags into numbers: `ret`
-    // receives r'_t (the reward plus the time-limit bootstrap) and `adv` the mask 1 − d_t.
-    // The bootstrap is a select, not a product with the flag, so that a terminal value that
-    // is not meant to be used (NaN, say) cannot leak in; the backward pass below multiplies
-    // values by the mask, which is why they must be finite.
-    let flags = x.terminated.iter().zip(x.truncated);
-    let inputs = x.rewards.iter().zip(x.terminal_values).zip(flags);
-    for ((rp, nd), ((&r, &tv), (&term, &trunc))) in ret.iter_mut().zip(adv.iter_mut()).zip(inputs) {
-        let boot = c.gamma * tv;
-        *rp = r + if trunc & !term { boot } else { F::zero() };
-        *nd = if term | trunc { F::zero() } else { F::one() };
-    }
-    // Backward over time, one block of columns at a time, so that a block's running Â_{t+1}
-    // and V(s_{t+1}) stay in registers for the whole time loop (a row-at-a-time loop over
-    // short rows spends its time on per-row overhead instead).
-    let mut j = 0;
-    while j + WIDE <= x.b {
-        block::<F, WIDE>(x, c, j, adv, ret);
-        j += WIDE;
-    }
-    while j + LANES <= x.b {
-        block::<F, LANES>(x, c, j, adv, ret);
-        j += LANES;
-    }
-    for j in j..x.b {
-        block::<F, 1>(x, c, j, adv, ret);
-    }
-}
-
-/// Columns `j..j + W`, every time step. On entry `ret` holds r'_t and `adv` holds 1 − d_t.
-#[inline(always)]
-fn block<F: Float, const W: usize>(
-    x: &GaeInput<'_, F>,
+/// GAE as a [`ColumnPass`]: outputs `a` = the advantages and `b` = the returns. Unlike
+/// V-trace's pass, this one holds the input by reference: by value, the f64 build of the
+/// 32-column block ran 12–20% slower (more spills), and the f32 one no faster.
+struct Pass<'k, 'a, F> {
+    x: &'k GaeInput<'a, F>,
     c: Coeffs<F>,
-    j: usize,
-    adv: &mut [F],
-    ret: &mut [F],
-) {
-    let lanes = |row: &[F], i: usize| -> [F; W] {
-        let row = &row[i..i + W];
-        std::array::from_fn(|l| row[l])
-    };
-    // Â_T = 0, so the general step below is exact on the last row too (δ + 0 = δ).
-    let mut a_next = [F::zero(); W];
-    let mut v_next = lanes(x.last_value, j);
-    for s in (0..x.t).rev() {
-        let i = s * x.b + j;
-        let (r, nd, v) = (lanes(ret, i), lanes(adv, i), lanes(x.values, i));
-        let (adv, ret) = (&mut adv[i..i + W], &mut ret[i..i + W]);
-        for l in 0..W {
-            // SB3's form and order of operations. A multiplication by the mask, not a
-            // select: selects here kept LLVM from vectorising the 8-lane block (26 µs
-            // instead of 7 µs for f32 2048×8).
-            let delta = r[l] + c.gamma * v_next[l] * nd[l] - v[l];
-            a_next[l] = delta + c.gl * nd[l] * a_next[l];
-            adv[l] = a_next[l];
-            ret[l] = a_next[l] + v[l];
+}
+
+impl<F: Float> ColumnPass for Pass<'_, '_, F> {
+    type F = F;
+    /// No FMA: both builds round every operation identically and give bit-identical results.
+    const FMA: bool = false;
+
+    #[inline(always)]
+    fn columns(&self) -> usize {
+        self.x.b
+    }
+
+    /// Turns the flags into numbers: `ret` receives r'_t (the reward plus the time-limit
+    /// bootstrap) and `adv` the mask 1 − d_t. The bootstrap is a select, not a product with
+    /// the flag, so that a terminal value that is not meant to be used (NaN, say) cannot leak
+    /// in; the backward pass multiplies values by the mask, which is why they must be finite.
+    #[inline(always)]
+    fn prepare<const FMA: bool>(&self, adv: &mut [F], ret: &mut [F]) {
+        let (x, c) = (self.x, self.c);
+        let flags = x.terminated.iter().zip(x.truncated);
+        let inputs = x.rewards.iter().zip(x.terminal_values).zip(flags);
+        for ((rp, nd), ((&r, &tv), (&term, &trunc))) in ret.iter_mut().zip(adv.iter_mut()).zip(inputs) {
+            let boot = c.gamma * tv;
+            *rp = r + if trunc & !term { boot } else { F::zero() };
+            *nd = if term | trunc { F::zero() } else { F::one() };
         }
-        v_next = v;
+    }
+
+    /// Columns `j..j + W`, every time step. On entry `ret` holds r'_t and `adv` holds 1 − d_t.
+    #[inline(always)]
+    fn block<const W: usize>(&self, j: usize, adv: &mut [F], ret: &mut [F]) {
+        let (x, c) = (self.x, self.c);
+        // Â_T = 0, so the general step below is exact on the last row too (δ + 0 = δ).
+        let mut a_next = [F::zero(); W];
+        let mut v_next = lanes::<F, W>(x.last_value, j);
+        for s in (0..x.t).rev() {
+            let i = s * x.b + j;
+            let (r, nd, v) = (lanes::<F, W>(ret, i), lanes::<F, W>(adv, i), lanes::<F, W>(x.values, i));
+            let (adv, ret) = (&mut adv[i..i + W], &mut ret[i..i + W]);
+            for l in 0..W {
+                // SB3's form and order of operations. A multiplication by the mask, not a
+                // select: selects here kept LLVM from vectorising the 8-lane block (26 µs
+                // instead of 7 µs for f32 2048×8).
+                let delta = r[l] + c.gamma * v_next[l] * nd[l] - v[l];
+                a_next[l] = delta + c.gl * nd[l] * a_next[l];
+                adv[l] = a_next[l];
+                ret[l] = a_next[l] + v[l];
+            }
+            v_next = v;
+        }
     }
 }
 

@@ -3,6 +3,7 @@
 
 pub mod gae;
 pub mod nstep;
+mod simd;
 pub mod vtrace;
 
 pub use gae::{GaeInput, GaeOutput, GaeParams, gae};

@@ -7,6 +7,7 @@
 
 use num_traits::Float;
 
+use super::simd::{self, ColumnPass, lanes};
 use crate::{HerdError, Result};
 
 const OP: &str = "vtrace";
@@ -224,7 +225,7 @@ pub fn vtrace<F: AdvFloat>(
         return Ok(());
     }
     let VTraceOutput { vs, pg_advantages } = out;
-    simd_dispatch(input, &p, vs, pg_advantages);
+    simd::run::<_, WIDE>(&Pass { x: *input, k: p }, vs, pg_advantages);
     Ok(())
 }
 
@@ -315,82 +316,62 @@ impl<F: AdvFloat> Kernel<F> {
     }
 }
 
-/// Columns per block of the backward pass: one AVX2 register of f32 (two SSE ones).
-const LANES: usize = 8;
-/// Columns per block where the batch is wide: several independent recurrences in flight hide
-/// the latency of each, and a block reads whole cache lines of every row.
+/// Columns per block where the batch is wide (see [`simd::run`]).
 const WIDE: usize = 16;
 
-/// Runs [`kernel`] compiled for AVX2 and FMA where the CPU has them (Intel since Haswell, AMD
-/// since Excavator), else for the baseline target (SSE2). AVX2 doubles the vector width and
-/// FMA shortens the f32 exponential by a third; FMA is used nowhere else, so the two paths
-/// agree to about an ulp of ρ (and exactly for f64).
-fn simd_dispatch<F: AdvFloat>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: `kernel_avx2_fma` only requires AVX2 and FMA, and the CPU has both
-        // (checked just above).
-        unsafe { kernel_avx2_fma(x, k, vs, pg) };
-        return;
-    }
-    kernel::<F, false>(x, k, vs, pg);
+/// V-trace as a [`ColumnPass`]: outputs `a` = v_s and `b` = the pg advantages. The input is
+/// held by value (it is a handful of slice references), so that [`simd::run`]'s read-only
+/// `&Pass` argument covers the slices' addresses and lengths too: held by reference, they were
+/// reloaded on every time step, and the f32 16-column block ran 4–7% slower at T = 100.
+struct Pass<'a, F> {
+    x: VTraceInput<'a, F>,
+    k: Kernel<F>,
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn kernel_avx2_fma<F: AdvFloat>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
-    kernel::<F, true>(x, k, vs, pg);
-}
+impl<F: AdvFloat> ColumnPass for Pass<'_, F> {
+    type F = F;
+    /// FMA shortens the f32 exponential by a third; it is used nowhere else, so the two builds
+    /// agree to about an ulp of ρ (and exactly for f64, whose exponential is the std one).
+    const FMA: bool = true;
 
-/// The whole computation on shape-checked, non-empty buffers. `FMA`: whether the code is
-/// compiled with fused multiply-adds available (see [`sealed::ExpKernel`]).
-#[inline(always)]
-fn kernel<F: AdvFloat, const FMA: bool>(x: &VTraceInput<'_, F>, k: &Kernel<F>, vs: &mut [F], pg: &mut [F]) {
-    // The pg buffer holds ρ_s until the backward pass overwrites it with A_s: one separate,
-    // branch-free pass lets the exponentials vectorise, and needs no scratch memory.
-    for (rho, &lr) in pg.iter_mut().zip(x.log_rhos) {
-        *rho = if FMA { lr.exp_fma() } else { lr.fast_exp() };
+    #[inline(always)]
+    fn columns(&self) -> usize {
+        self.x.b
     }
-    // Backward over time, one block of columns at a time, so that the running v_{s+1} −
-    // V(x_{s+1}) and V(x_{s+1}) of a block stay in registers for the whole time loop (a
-    // row-at-a-time loop over short rows spends its time on per-row overhead instead).
-    let mut j = 0;
-    while j + WIDE <= x.b {
-        k.block::<WIDE>(x, j, vs, pg);
-        j += WIDE;
-    }
-    while j + LANES <= x.b {
-        k.block::<LANES>(x, j, vs, pg);
-        j += LANES;
-    }
-    for j in j..x.b {
-        k.block::<1>(x, j, vs, pg);
-    }
-}
 
-impl<F: AdvFloat> Kernel<F> {
+    /// ρ_s = exp(log_rhos_s) into the pg buffer, which holds it until the backward pass
+    /// overwrites it with A_s: one separate, branch-free pass lets the exponentials vectorise,
+    /// and needs no scratch memory. See [`sealed::ExpKernel`] for `FMA`.
+    #[inline(always)]
+    fn prepare<const FMA: bool>(&self, _vs: &mut [F], pg: &mut [F]) {
+        for (rho, &lr) in pg.iter_mut().zip(self.x.log_rhos) {
+            *rho = if FMA { lr.exp_fma() } else { lr.fast_exp() };
+        }
+    }
+
     /// Columns `j..j + W`, every time step. On entry `pg` holds ρ; on exit it holds A_s and
     /// `vs` holds v_s.
     #[inline(always)]
-    fn block<const W: usize>(&self, x: &VTraceInput<'_, F>, j: usize, vs: &mut [F], pg: &mut [F]) {
-        let lanes = |row: &[F], i: usize| -> [F; W] {
-            let row = &row[i..i + W];
-            std::array::from_fn(|l| row[l])
-        };
+    fn block<const W: usize>(&self, j: usize, vs: &mut [F], pg: &mut [F]) {
+        let (x, k) = (&self.x, &self.k);
         // v_{s+1} − V(x_{s+1}), zero at s + 1 = T, where v_T = V(x_T). Then the general row
         // below is exact on row T−1 too: q = V(x_T) + mix·0 and δ + γ·c·0 = δ.
         let mut acc = [F::zero(); W];
-        let mut v_next = lanes(x.bootstrap_value, j);
+        let mut v_next = lanes::<F, W>(x.bootstrap_value, j);
         for s in (0..x.t).rev() {
             let i = s * x.b + j;
-            let (rho, r, g, v) =
-                (lanes(pg, i), lanes(x.rewards, i), lanes(x.discounts, i), lanes(x.values, i));
+            let (rho, r, g, v) = (
+                lanes::<F, W>(pg, i),
+                lanes::<F, W>(x.rewards, i),
+                lanes::<F, W>(x.discounts, i),
+                lanes::<F, W>(x.values, i),
+            );
             let (vs, pg) = (&mut vs[i..i + W], &mut pg[i..i + W]);
             for l in 0..W {
-                let delta = min(self.clip_rho, rho[l]) * (r[l] + g[l] * v_next[l] - v[l]);
-                let q = v_next[l] + self.pg_mix * acc[l];
-                pg[l] = min(self.clip_pg_rho, rho[l]) * (r[l] + g[l] * q - v[l]);
-                let c = self.lambda * min(self.clip_c, rho[l]);
+                let delta = min(k.clip_rho, rho[l]) * (r[l] + g[l] * v_next[l] - v[l]);
+                let q = v_next[l] + k.pg_mix * acc[l];
+                pg[l] = min(k.clip_pg_rho, rho[l]) * (r[l] + g[l] * q - v[l]);
+                let c = k.lambda * min(k.clip_c, rho[l]);
                 acc[l] = delta + g[l] * c * acc[l];
                 vs[l] = v[l] + acc[l];
             }
