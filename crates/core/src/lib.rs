@@ -3,7 +3,9 @@
 //! - [`env`]: Gymnasium environments with exact dynamics, and [`VecEnv`] to step many at once.
 //! - [`replay`]: the replay buffer and its sum tree; [`rollout`]: the rollout an actor sends.
 //! - Advantage maths as pure functions over time-major batches ([`advantage`]: V-trace, GAE,
-//!   n-step returns) and the training losses ([`loss`]: PPO, DQN, SAC).
+//!   n-step returns, the time-limit bootstrap of truncated steps) and the training losses the
+//!   learners run, as Candle tensor operations next to their tested scalar forms ([`loss`]:
+//!   PPO, IMPALA, DQN's Huber, SAC's temperature).
 //! - Candle policies ([`policy`]), their safetensors format, the optimiser ([`optim`]),
 //!   learning-rate schedules and running normalisers.
 //! - Exploration noise for continuous actions ([`noise`]: white or pink).
@@ -29,6 +31,7 @@ pub use normalizer::{RewardNormalizer, RunningMeanStd};
 pub use advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep};
 pub use optim::{LrSchedule, Optimizer, OptimizerKind};
 pub use policy::{ActBatch, ActorCritic, PolicySpec, QNetSpec, QNetwork};
+pub use loss::impala::{ImpalaLossInput, ImpalaLossOutput, ImpalaLossParams, impala_loss};
 pub use loss::ppo::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};
 pub use replay::{
     ActionColumn, ActionLayout, Prioritization, ReplayBuffer, ReplayConfig, SampleBatch, TransitionsRef,
@@ -38,4 +41,5 @@ pub use rng::HerdRng;
 pub use spaces::Space;
 pub use replay::sum_tree::SumTree;
 pub use env::vec_env::{Actions, EpisodeRecord, VecEnv, VecEnvSnapshot};
+pub use advantage::truncation::{TruncationInput, TruncationParams, bootstrap_truncated};
 pub use advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};

@@ -1,5 +1,6 @@
 //! DQN's bootstrap targets and loss, as pure functions over one sampled replay batch:
-//! (double) DQN targets (Mnih et al. 2015; van Hasselt et al. 2016) and the Huber loss.
+//! (double) DQN targets (Mnih et al. 2015; van Hasselt et al. 2016) and the Huber loss, in a
+//! scalar form and as Candle tensor operations ([`Huber::loss`]).
 //!
 //! Batch convention: element i of every `[B]` slice belongs to transition
 //! `(s_i, a_i, r_i, s'_i)` of the batch; `[B × n]` slices are row-major with transition i in row
@@ -8,6 +9,7 @@
 //! state. Where it is exactly 0, the bootstrap inputs of that row are not read (they may hold
 //! anything, NaN included), so a terminal next state never leaks into a target.
 
+use candle_core::Tensor;
 use num_traits::Float;
 
 use crate::{HerdError, Result};
@@ -124,7 +126,8 @@ fn argmax<F: Float>(row: &[F]) -> usize {
 /// ```
 ///
 /// With δ = 1 this is PyTorch's `smooth_l1_loss` (β = 1), which CleanRL's and SB3's DQN use.
-/// A learner computes the batched loss with tensor ops; this scalar form is its reference.
+/// [`Huber::loss`] is the batched, differentiable form the learner runs; the scalar
+/// [`Huber::value`] and [`Huber::derivative`] are its reference.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Huber {
     delta: f64,
@@ -164,5 +167,31 @@ impl Huber {
     /// dL_δ/dx, the TD error clipped to [−δ, δ].
     pub fn derivative(&self, x: f64) -> f64 {
         x.clamp(-self.delta, self.delta)
+    }
+
+    /// L_δ of every element of `x` (any shape and float dtype), as differentiable Candle
+    /// operations, in the form
+    ///
+    /// ```text
+    /// L_δ(x) = ½·min(|x|, δ)² + δ·(|x| − min(|x|, δ))
+    /// ```
+    ///
+    /// which is L_δ on both sides of δ and whose gradient is x clipped to [−δ, δ], with no
+    /// branch. The reduction over the batch (DQN's importance-weighted mean) is the caller's.
+    ///
+    /// Errors: [`HerdError::Shape`] for an integer dtype (Candle would panic on it);
+    /// [`HerdError::Candle`] if a tensor operation fails.
+    pub fn loss(&self, x: &Tensor) -> Result<Tensor> {
+        if !x.dtype().is_float() {
+            return Err(HerdError::shape(
+                "Huber::loss",
+                format!("x has dtype {:?}, expected a float dtype", x.dtype()),
+            ));
+        }
+        let delta = self.delta;
+        let a = x.abs()?;
+        let quad = a.clamp(0.0, delta)?;
+        let lin = (&a - &quad)?;
+        Ok(((quad.sqr()? * 0.5)? + (lin * delta)?)?)
     }
 }

@@ -1,11 +1,14 @@
 //! SAC's soft clipped double-Q targets and temperature loss, as pure functions over one
 //! sampled replay batch (batch convention as in [`super::dqn`]: `discounts[i]` multiplies the
-//! bootstrap and is 0 after a terminal state, whose bootstrap inputs are then not read).
+//! bootstrap and is 0 after a terminal state, whose bootstrap inputs are then not read). The
+//! temperature loss comes in a scalar form with its gradient ([`sac_temperature_loss`]) and
+//! as the Candle tensor operations the learner differentiates ([`sac_alpha_loss`]).
 //!
 //! References: Haarnoja et al. 2018a is "Soft Actor-Critic: Off-Policy Maximum Entropy Deep
 //! Reinforcement Learning with a Stochastic Actor" (ICML), 2018b is "Soft Actor-Critic
 //! Algorithms and Applications" (arXiv:1812.05905), which adds the learned temperature.
 
+use candle_core::Tensor;
 use num_traits::Float;
 
 use crate::{HerdError, Result};
@@ -145,6 +148,74 @@ pub fn sac_temperature_loss<F: Float>(
     let sum: f64 = log_pis.iter().map(|lp| lp.to_f64().unwrap_or(f64::NAN) + target_entropy).sum();
     let mean = sum / log_pis.len() as f64;
     Ok(TemperatureLoss { loss: -log_alpha * mean, grad_log_alpha: -mean })
+}
+
+/// Parameters of [`sac_alpha_loss`]. No `Default`: H̄ depends on the action space (see
+/// [`default_target_entropy`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlphaLossParams {
+    /// H̄, the target entropy (finite).
+    pub target_entropy: f64,
+}
+
+/// One batch of fresh samples a_i ~ π(·|s_i) for [`sac_alpha_loss`], tensors of one float
+/// dtype and device.
+#[derive(Debug, Clone, Copy)]
+pub struct AlphaLossInput<'a> {
+    /// log α, the trained parameter: `[1]` (or rank 0).
+    pub log_alpha: &'a Tensor,
+    /// `[B]`: log π(a_i|s_i), with the tanh correction. Detached inside: the temperature loss
+    /// trains log α only.
+    pub log_probs: &'a Tensor,
+}
+
+/// SAC's temperature loss as Candle tensor operations, so that `backward()` reaches log α:
+///
+/// ```text
+/// J(log α) = −(1/B) Σ_i log α · (log π(a_i|s_i) + H̄)
+/// ```
+///
+/// the objective of Haarnoja et al. 2018b (eq. 18) in SB3's log-α form; see
+/// [`sac_temperature_loss`], its scalar reference (value and gradient), for the derivation and
+/// how it relates to CleanRL's α form. Returns J as a rank-0 tensor (`[1]`-shaped log α
+/// broadcasts over the batch, then the mean reduces it).
+///
+/// Errors: [`HerdError::Shape`] unless `log_probs` is `[B]` with B ≥ 1 and `log_alpha` has
+/// one element, both of one float dtype; [`HerdError::InvalidParameter`] if H̄ is not finite;
+/// [`HerdError::Candle`] if a tensor operation fails.
+pub fn sac_alpha_loss(input: &AlphaLossInput<'_>, params: &AlphaLossParams) -> Result<Tensor> {
+    const OP: &str = "sac_alpha_loss";
+    if !params.target_entropy.is_finite() {
+        return Err(HerdError::InvalidParameter {
+            op: OP,
+            name: "target_entropy",
+            value: params.target_entropy.to_string(),
+            allowed: "finite",
+        });
+    }
+    let (log_alpha, log_probs) = (input.log_alpha, input.log_probs);
+    let dtype = log_probs.dtype();
+    if !dtype.is_float() || log_alpha.dtype() != dtype {
+        return Err(HerdError::shape(
+            OP,
+            format!(
+                "log_alpha has dtype {:?} and log_probs {dtype:?}, expected one float dtype",
+                log_alpha.dtype()
+            ),
+        ));
+    }
+    if !matches!(log_probs.dims(), [b] if *b > 0) || log_alpha.elem_count() != 1 || log_alpha.rank() > 1 {
+        return Err(HerdError::shape(
+            OP,
+            format!(
+                "log_alpha has shape {:?} and log_probs {:?}, expected [1] (or []) and [B] with B ≥ 1",
+                log_alpha.dims(),
+                log_probs.dims()
+            ),
+        ));
+    }
+    let shifted = (log_probs.detach() + params.target_entropy)?;
+    Ok(log_alpha.broadcast_mul(&shifted)?.mean_all()?.neg()?)
 }
 
 /// The target entropy H̄ = −dim(A) of Haarnoja et al. 2018b (section 5 and their appendix's
