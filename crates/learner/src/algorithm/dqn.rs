@@ -18,7 +18,7 @@ use std::collections::BTreeMap;
 use candle_core::{D, Device, Tensor};
 use herd_core::HerdRng;
 use herd_core::advantage::nstep::NStepParams;
-use herd_core::loss::{DqnTargetInput, DqnTargetParams, double_dqn_targets};
+use herd_core::loss::{DqnTargetInput, DqnTargetParams, Huber, double_dqn_targets};
 use herd_core::optim::{Optimizer, OptimizerKind};
 use herd_core::policy::{Activation, QNetSpec, QNetwork, with_f32_slice};
 use herd_core::replay::{ActionLayout, Prioritization, ReplayBuffer, SampleBatch, beta_at};
@@ -48,6 +48,7 @@ struct DqnState {
 /// The DQN learner.
 #[derive(Debug)]
 pub struct DqnLearner {
+    /// The online Q-network (trained, and what the actors run).
     pub online: QNetwork,
     target: QNetwork,
     optimizer: Optimizer,
@@ -60,15 +61,8 @@ pub struct DqnLearner {
     feed: FeedScratch,
     sample: SampleBatch,
     targets: Vec<f32>,
-}
-
-/// Huber loss per element (δ = `delta`), as differentiable tensor operations:
-/// ½·min(|x|, δ)² + δ·(|x| − min(|x|, δ)).
-pub fn huber(x: &Tensor, delta: f64) -> Result<Tensor> {
-    let a = x.abs()?;
-    let quad = a.clamp(0.0, delta)?;
-    let lin = (&a - &quad)?;
-    Ok(((quad.sqr()? * 0.5)? + (lin * delta)?)?)
+    /// The TD-error loss, with `dqn.huber_delta`.
+    huber: Huber,
 }
 
 impl DqnLearner {
@@ -112,6 +106,7 @@ impl DqnLearner {
                 Prioritization::Uniform
             },
         })?;
+        let huber = Huber::new(d.huber_delta)?;
         Ok(Self {
             online,
             target,
@@ -127,6 +122,7 @@ impl DqnLearner {
             feed: FeedScratch::default(),
             sample: SampleBatch::new(),
             targets: Vec::new(),
+            huber,
         })
     }
 
@@ -168,7 +164,7 @@ impl DqnLearner {
         let y = Tensor::from_slice(&self.targets, bsz, &dev)?;
         let td = (&q_sa - &y)?;
         let w = Tensor::from_slice(&s.weights, bsz, &dev)?;
-        let loss = (huber(&td, self.cfg.huber_delta)? * w)?.mean_all()?;
+        let loss = (self.huber.loss(&td)? * w)?.mean_all()?;
         let grads = loss.backward()?;
         let stats =
             self.optimizer.step(self.online.params(), &grads, self.cfg.lr, Some(self.cfg.max_grad_norm))?;
@@ -271,15 +267,6 @@ impl Algorithm for DqnLearner {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-
-    #[test]
-    fn huber_is_quadratic_inside_delta_and_linear_outside() {
-        let x = Tensor::new(&[-3.0f32, -0.5, 0.0, 0.5, 2.0], &Device::Cpu).unwrap();
-        let h: Vec<f32> = huber(&x, 1.0).unwrap().to_vec1().unwrap();
-        assert_eq!(h, vec![2.5, 0.125, 0.0, 0.125, 1.5]);
-        let h2: Vec<f32> = huber(&x, 2.0).unwrap().to_vec1().unwrap();
-        assert_eq!(h2, vec![4.0, 0.125, 0.0, 0.125, 2.0]);
-    }
 
     #[test]
     fn updates_follow_the_replay_ratio_and_reduce_the_td_loss() {

@@ -7,24 +7,30 @@
 //!     − entropy_coef · mean_s H(π(·|x_s))                            (entropy bonus)
 //! ```
 //!
+//! (the loss is [`herd_core::loss::impala_loss`]).
+//!
 //! Synchronous and transport-free: [`ImpalaLearner::learn`] takes validated rollouts and
 //! returns metrics, so tests drive it in-process and the server runs it on its own thread.
 //!
 //! Truncation: a step that ended by the time limit is bootstrapped from the value of its final
-//! observation, folded into the reward (`r + γ·V(x_final)`) with the trace cut there, as SB3
-//! does for GAE.
+//! observation, folded into the reward with the trace cut there
+//! ([`herd_core::advantage::bootstrap_truncated`]), as SB3 does for GAE.
 
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
-use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
-use herd_core::policy::{ActorCritic, PolicySpec, with_f32_slice};
-use herd_core::rollout::Rollout;
+use herd_core::advantage::truncation::{TruncationInput, TruncationParams, bootstrap_truncated};
 use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
+use herd_core::loss::impala::{
+    ImpalaLossInput, ImpalaLossOutput, ImpalaLossParams, impala_loss, standardize_pg_advantages,
+};
+use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::PolicyArchitecture;
+use herd_core::policy::{ActorCritic, PolicySpec};
+use herd_core::rollout::Rollout;
 
 use super::batch::Batch;
-use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};
+use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic, terminal_values};
 use super::{Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{ImpalaConfig, OptimizerName, ScheduleName};
 use crate::error::Result;
@@ -32,7 +38,9 @@ use crate::error::Result;
 /// The learner's model and optimiser.
 #[derive(Debug)]
 pub struct ImpalaLearner {
+    /// The actor-critic being trained (its weights are what the actors run).
     pub policy: ActorCritic,
+    /// The optimiser of `policy`'s parameters.
     pub optimizer: Optimizer,
     cfg: ImpalaConfig,
     schedule: LrSchedule,
@@ -93,16 +101,9 @@ impl ImpalaLearner {
 
         let gamma = self.cfg.gamma as f32;
         if !final_obs.is_empty() {
-            let k = final_obs.len() / o;
-            let v_final = self.policy.value(&Tensor::from_vec(final_obs, (k, o), &dev)?)?;
-            let mut v_final_iter = Vec::with_capacity(k);
-            with_f32_slice(&v_final, |v| v_final_iter.extend_from_slice(v))?;
-            let mut it = v_final_iter.into_iter();
-            for (r, &tr) in rewards.iter_mut().zip(&trunc_only) {
-                if tr {
-                    *r += gamma * it.next().unwrap_or(0.0);
-                }
-            }
+            let final_values = terminal_values(&self.policy, &final_obs, &trunc_only)?;
+            let input = TruncationInput { truncated_only: &trunc_only, final_values: &final_values };
+            bootstrap_truncated(&mut rewards, &input, &TruncationParams { gamma: self.cfg.gamma })?;
         }
         let discounts: Vec<f32> = done.iter().map(|&d| if d { 0.0 } else { gamma }).collect();
         let log_rhos: Vec<f32> = logp_v.iter().zip(&behaviour).map(|(p, m)| p - m).collect();
@@ -129,18 +130,20 @@ impl ImpalaLearner {
 
         let vs = Tensor::from_slice(&self.vtrace_out.vs, n, &dev)?;
         if self.cfg.normalize_advantages && n > 1 {
-            let a = &mut self.vtrace_out.pg_advantages;
-            let mean = a.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
-            let var = a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-            let scale = 1.0 / (var.sqrt() + 1e-8);
-            a.iter_mut().for_each(|x| *x = ((*x as f64 - mean) * scale) as f32);
+            standardize_pg_advantages(&mut self.vtrace_out.pg_advantages)?;
         }
         let adv = Tensor::from_slice(&self.vtrace_out.pg_advantages, n, &dev)?;
-        let policy_loss = (logp * adv)?.mean_all()?.neg()?;
-        let baseline_loss = ((vs - &values)?.sqr()?.mean_all()? * 0.5)?;
-        let entropy = self.policy.entropy(&head)?.mean_all()?;
-        let loss = ((&policy_loss + (&baseline_loss * self.cfg.baseline_coef)?)?
-            - (&entropy * self.cfg.entropy_coef)?)?;
+        let entropy = self.policy.entropy(&head)?;
+        let ImpalaLossOutput { loss, policy_loss, baseline_loss, entropy } = impala_loss(
+            &ImpalaLossInput {
+                log_probs: &logp,
+                pg_advantages: &adv,
+                vs: &vs,
+                values: &values,
+                entropy: &entropy,
+            },
+            &ImpalaLossParams { baseline_coef: self.cfg.baseline_coef, entropy_coef: self.cfg.entropy_coef },
+        )?;
         let grads = loss.backward()?;
         let lr = self.schedule.lr(self.cfg.lr, progress);
         let stats = self.optimizer.step(self.policy.params(), &grads, lr, Some(self.cfg.max_grad_norm))?;

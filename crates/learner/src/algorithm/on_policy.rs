@@ -1,11 +1,12 @@
 //! What the actor-critic learners (IMPALA, PPO) share: the policy architecture a config asks
-//! for, the batch's actions as a tensor, and the policy + optimiser checkpoint files.
+//! for, the batch's actions as a tensor, the values of the truncated steps' final observations,
+//! and the policy + optimiser checkpoint files.
 
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
 use herd_core::optim::Optimizer;
-use herd_core::policy::{ActorCritic, PolicySpec};
+use herd_core::policy::{ActorCritic, PolicySpec, with_f32_slice};
 
 use super::files::{OPTIMIZER_FILE, POLICY_FILE, file};
 use crate::config::{ActivationName, TrainConfig};
@@ -34,6 +35,30 @@ pub fn actions_tensor(discrete: Vec<i64>, continuous: Vec<f32>, n: usize) -> Res
     } else {
         Tensor::from_vec(discrete, n, &dev)?
     })
+}
+
+/// `[T × B]` V(final observation) of every truncated-not-terminated step (0 elsewhere), the
+/// `final_values` of [`herd_core::advantage::bootstrap_truncated`] and the `terminal_values`
+/// of GAE. `final_obs` is the batch's `[K × O]` final observations, one per flagged step in
+/// order (as [`super::batch::Batch::final_obs`] holds them, normalised if the policy's
+/// observations are); an empty `final_obs` gives all zeros without a forward pass.
+pub fn terminal_values(policy: &ActorCritic, final_obs: &[f32], truncated_only: &[bool]) -> Result<Vec<f32>> {
+    let mut values = vec![0.0f32; truncated_only.len()];
+    if final_obs.is_empty() {
+        return Ok(values);
+    }
+    let o = policy.spec().obs_dim;
+    let k = final_obs.len() / o;
+    let v = policy.value(&Tensor::from_slice(final_obs, (k, o), &Device::Cpu)?)?;
+    with_f32_slice(&v, |v| {
+        let mut it = v.iter();
+        for (tv, &tr) in values.iter_mut().zip(truncated_only) {
+            if tr {
+                *tv = *it.next().unwrap_or(&0.0);
+            }
+        }
+    })?;
+    Ok(values)
 }
 
 /// The checkpoint files of an actor-critic learner: the policy and its optimiser.

@@ -15,7 +15,8 @@
 //!   V-trace targets v_s and the advantages ρ̄_s(r_s + γ v_{s+1} − V(x_s)), computed with the
 //!   learner's current values and π/μ ratios; the surrogate's ratio is taken against the
 //!   behaviour policy μ's log-probabilities. This is Sample Factory's APPO (Petrenko et al.
-//!   2020, "Sample Factory", §3.3) and RLlib's APPO.
+//!   2020, "Sample Factory", §3.3) and RLlib's APPO. Time-limit truncation is bootstrapped as
+//!   in IMPALA ([`herd_core::advantage::bootstrap_truncated`]).
 //!
 //! Observation normalisation uses running statistics that travel with the weights, so the
 //! actors normalise exactly as the learner does; they are updated after each iteration, so an
@@ -28,9 +29,10 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use herd_core::HerdRng;
 use herd_core::advantage::gae::{GaeInput, GaeOutput, GaeParams, gae};
+use herd_core::advantage::truncation::{TruncationInput, TruncationParams, bootstrap_truncated};
 use herd_core::normalizer::{NORM_EPS, RunningMeanStd};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
-use herd_core::policy::{ActorCritic, with_f32_slice};
+use herd_core::policy::ActorCritic;
 use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::policy::PolicyArchitecture;
 use herd_core::rollout::Rollout;
@@ -43,7 +45,7 @@ use super::{ActorHints, Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use super::batch::Batch;
 use crate::config::{PpoConfig, PpoMode, ScheduleName, TrainConfig};
 use crate::error::Result;
-use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic};
+use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic, terminal_values};
 
 const STATE_FILE: &str = "ppo_state.json";
 /// Scaled rewards are clipped to ±this (Gymnasium's `NormalizeReward` default).
@@ -63,7 +65,9 @@ struct PpoState {
 /// The PPO learner.
 #[derive(Debug)]
 pub struct PpoLearner {
+    /// The actor-critic being trained (its weights are what the actors run).
     pub policy: ActorCritic,
+    /// The optimiser of `policy`'s parameters.
     pub optimizer: Optimizer,
     cfg: PpoConfig,
     /// On-policy waiting: rollouts per actor and weights version (sync PPO; 0 otherwise).
@@ -179,19 +183,7 @@ impl PpoLearner {
         let bootstrap: Vec<f32> = out.value.narrow(0, n, b)?.to_vec1()?;
         let actions_t = actions_tensor(batch.discrete.clone(), batch.continuous.clone(), n)?;
         let trunc_only = batch.truncated_only();
-        let mut terminal_values = vec![0.0f32; n];
-        if !final_obs.is_empty() {
-            let k = final_obs.len() / o;
-            let v = self.policy.value(&Tensor::from_slice(&final_obs, (k, o), &dev)?)?;
-            with_f32_slice(&v, |v| {
-                let mut it = v.iter();
-                for (tv, &tr) in terminal_values.iter_mut().zip(&trunc_only) {
-                    if tr {
-                        *tv = *it.next().unwrap_or(&0.0);
-                    }
-                }
-            })?;
-        }
+        let terminal_values = terminal_values(&self.policy, &final_obs, &trunc_only)?;
 
         let (advantages, returns) = match self.cfg.mode {
             PpoMode::Sync => {
@@ -215,11 +207,8 @@ impl PpoLearner {
                 let log_rhos: Vec<f32> =
                     logp.iter().zip(&batch.behaviour_log_probs).map(|(p, m)| p - m).collect();
                 let mut folded = rewards.clone();
-                for ((r, &tr), &v) in folded.iter_mut().zip(&trunc_only).zip(&terminal_values) {
-                    if tr {
-                        *r += gamma * v;
-                    }
-                }
+                let input = TruncationInput { truncated_only: &trunc_only, final_values: &terminal_values };
+                bootstrap_truncated(&mut folded, &input, &TruncationParams { gamma: self.cfg.gamma })?;
                 let discounts: Vec<f32> = batch
                     .terminated
                     .iter()

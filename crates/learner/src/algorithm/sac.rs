@@ -20,7 +20,10 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Tensor};
 use herd_core::HerdRng;
 use herd_core::advantage::nstep::NStepParams;
-use herd_core::loss::{SacTargetInput, SacTargetParams, default_target_entropy, sac_q_targets};
+use herd_core::loss::{
+    AlphaLossInput, AlphaLossParams, SacTargetInput, SacTargetParams, default_target_entropy, sac_alpha_loss,
+    sac_q_targets,
+};
 use herd_core::optim::{Optimizer, OptimizerKind};
 use herd_core::policy::params::{FileHeader, ParamStore};
 use herd_core::policy::{
@@ -59,6 +62,7 @@ struct SacState {
 /// The SAC learner.
 #[derive(Debug)]
 pub struct SacLearner {
+    /// The squashed-Gaussian policy (what the actors run).
     pub actor: SquashedGaussianActor,
     critic: TwinQ,
     target: TwinQ,
@@ -249,8 +253,10 @@ impl SacLearner {
                 m.entropy = -(logp.mean_all()?.to_scalar::<f32>()? as f64);
                 if self.cfg.autotune {
                     let la = self.log_alpha_tensor()?;
-                    let shifted = (logp.detach() + self.target_entropy)?;
-                    let alpha_loss = la.broadcast_mul(&shifted)?.mean_all()?.neg()?;
+                    let alpha_loss = sac_alpha_loss(
+                        &AlphaLossInput { log_alpha: &la, log_probs: &logp },
+                        &AlphaLossParams { target_entropy: self.target_entropy },
+                    )?;
                     let grads = alpha_loss.backward()?;
                     self.alpha_opt.step(&self.log_alpha, &grads, self.cfg.alpha_lr, None)?;
                 }
