@@ -49,3 +49,49 @@ fn learner_and_an_actor_solve_cartpole() {
     assert!((8.0..=500.0).contains(&mean), "{text}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The children of process `pid` (Linux: `/proc/PID/task/PID/children`).
+fn children_of(pid: u32) -> Vec<u32> {
+    std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
+        .unwrap_or_default()
+        .split_whitespace()
+        .filter_map(|p| p.parse().ok())
+        .collect()
+}
+
+/// Whether `pid` is a process that has not exited (a zombie has exited).
+fn running(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|s| s.rsplit(')').next().is_some_and(|rest| !rest.trim_start().starts_with('Z')))
+}
+
+/// SIGTERM to `herd train` stops its learner (which writes its final checkpoint and summary)
+/// and its actors: nothing outlives the command.
+#[test]
+fn sigterm_to_herd_train_stops_the_learner_and_the_actors() {
+    let dir = temp_dir("train-sigterm");
+    let run = dir.join("run");
+    let cfg = config(&dir, "total_env_steps = 1000000000\n");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
+        .args(["train", cfg.to_str().unwrap(), "--quiet", "--run-dir", run.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let mut train = Proc(child);
+    wait_for(Duration::from_secs(60), "the learner and both actors, training", || {
+        children_of(pid).len() == 3
+            && std::fs::read_to_string(run.join("metrics.csv")).is_ok_and(|m| m.lines().count() >= 3)
+    });
+    let roles = children_of(pid);
+    train.sigterm();
+    let status = train.wait_exit(Duration::from_secs(30)).expect("herd train exits after SIGTERM");
+    assert_eq!(status.code(), Some(2), "an unsolved, interrupted run exits with 2");
+    assert!(run.join("summary.json").exists(), "the learner wrote its summary");
+    assert!(!herd_learner::trainer::checkpoint::list(&run).unwrap().is_empty(), "a final checkpoint");
+    for r in roles {
+        assert!(!running(r), "process {r} of the run outlived herd train");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -47,7 +47,7 @@ impl Children {
             if let Some(status) = self.procs[i].0.try_wait()? {
                 return Ok(status);
             }
-            if INTERRUPTED.load(Ordering::SeqCst) {
+            if interrupted() {
                 bail!("interrupted");
             }
             std::thread::sleep(Duration::from_millis(50));
@@ -91,6 +91,11 @@ static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 extern "C" fn on_signal(_sig: libc::c_int) {
     // Only an atomic store: async-signal-safe.
     INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Whether SIGINT or SIGTERM arrived while an [`InterruptGuard`] is alive.
+pub(crate) fn interrupted() -> bool {
+    INTERRUPTED.load(Ordering::SeqCst)
 }
 
 /// Routes SIGINT and SIGTERM to a flag that [`Children::wait_interruptible`] polls while

@@ -13,7 +13,7 @@ use herd_learner::config::TrainConfig;
 use herd_learner::run::Summary;
 use herd_wire::{ConnectOptions, pb};
 
-use crate::child::Children;
+use crate::child::{Children, InterruptGuard, interrupted};
 
 /// `herd train`'s arguments.
 #[derive(Debug, Args)]
@@ -65,6 +65,10 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
         learner_cmd.arg("--resume");
     }
     let learner_log = std::fs::File::create(logs.join("learner.log"))?;
+    // SIGTERM/SIGINT to `herd train` stop the run the same way for every child: the flag ends
+    // the loop below, and dropping `children` sends SIGTERM to the learner (which writes its
+    // final checkpoint) and the actors, then waits for them.
+    let _signals = InterruptGuard::install();
     let mut children = Children::default();
     let learner =
         children.spawn(learner_cmd.stdout(Stdio::piped()).stderr(learner_log), false, "the learner")?;
@@ -96,6 +100,10 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
     });
     let mut client = None;
     loop {
+        if interrupted() {
+            tracing::info!("signal received: stopping the learner and the actors");
+            break;
+        }
         if let Some(status) = children.get(0).try_wait()? {
             if !status.success() {
                 bail!("the learner exited with {status} (see {})", logs.join("learner.log").display());
