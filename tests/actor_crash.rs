@@ -46,7 +46,8 @@ fn killed_actor_is_replaced_and_training_goes_on() {
     assert!(status(&rt, &mut c).rejected.iter().all(|r| r.reason == "stale" || r.reason == "stream_error"));
     // The standard gRPC health service reports SERVING.
     let health = rt.block_on(async {
-        let ch = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+        let opts = herd_wire::ConnectOptions { url: url.clone(), ..Default::default() };
+        let ch = herd_wire::connect::channel(&opts).await.unwrap();
         tonic_health::pb::health_client::HealthClient::new(ch)
             .check(tonic_health::pb::HealthCheckRequest { service: "herd.v1.Learner".into() })
             .await

@@ -14,27 +14,8 @@ use tonic::Code;
 
 const TOKEN: &str = "s3cret-token";
 
-type AuthClient = pb::learner_client::LearnerClient<
-    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Auth>,
->;
-
-#[derive(Clone)]
-struct Auth(Option<&'static str>);
-impl tonic::service::Interceptor for Auth {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(t) = self.0 {
-            req.metadata_mut().insert("authorization", format!("Bearer {t}").parse().unwrap());
-        }
-        Ok(req)
-    }
-}
-
-fn auth_client(rt: &tokio::runtime::Runtime, url: &str, token: Option<&'static str>) -> AuthClient {
-    let plain = client(rt, url); // readiness
-    drop(plain);
-    let ch =
-        rt.block_on(tonic::transport::Endpoint::from_shared(url.to_string()).unwrap().connect()).unwrap();
-    pb::learner_client::LearnerClient::with_interceptor(ch, Auth(token)).max_encoding_message_size(64 << 20)
+fn auth_client(rt: &tokio::runtime::Runtime, url: &str, token: Option<&'static str>) -> herd_wire::Client {
+    client_with(rt, url, token)
 }
 
 /// A well-formed rollout of this run's shape (T = 32, B = 16, CartPole).
@@ -63,7 +44,7 @@ fn good(run_id: &str, version: u64) -> pb::Rollout {
 /// Sends one rollout on a fresh stream; returns the first ack or the stream's status.
 fn send(
     rt: &tokio::runtime::Runtime,
-    c: &mut AuthClient,
+    c: &mut herd_wire::Client,
     r: pb::Rollout,
 ) -> Result<pb::RolloutAck, tonic::Status> {
     rt.block_on(async {
@@ -114,7 +95,8 @@ fn bad_rollouts_are_rejected_counted_and_training_continues() {
 
     // A real actor trains meanwhile (with the token).
     let _actor = start_actor(&url, &[("HERD_TOKEN", TOKEN)]);
-    let status = |c: &mut AuthClient| rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
+    let status =
+        |c: &mut herd_wire::Client| rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
     wait_for(Duration::from_secs(60), "training to start", || status(&mut c).env_steps > 5_000);
 
     // NaN.

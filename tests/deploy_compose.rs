@@ -101,14 +101,13 @@ fn count(haystack: &str, needle: &str) -> usize {
 /// published port accepts connections even while the container is down).
 fn try_status(rt: &tokio::runtime::Runtime, url: &str) -> Option<pb::StatusResponse> {
     rt.block_on(async {
-        let ch = tonic::transport::Endpoint::from_shared(url.to_string())
-            .ok()?
-            .connect_timeout(Duration::from_secs(2))
-            .timeout(Duration::from_secs(3))
-            .connect()
-            .await
-            .ok()?;
-        let mut c = pb::learner_client::LearnerClient::new(ch);
+        let opts = herd_wire::ConnectOptions {
+            url: url.to_string(),
+            connect_timeout: Some(Duration::from_secs(2)),
+            request_timeout: Some(Duration::from_secs(3)),
+            ..Default::default()
+        };
+        let mut c = herd_wire::connect(&opts).await.ok()?;
         Some(c.status(pb::StatusRequest {}).await.ok()?.into_inner())
     })
 }

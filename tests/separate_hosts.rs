@@ -108,27 +108,18 @@ fn on_host<T: Send + 'static>(ns: &str, f: impl FnOnce() -> T + Send + 'static) 
 /// The learner's `Status` over TLS with the token, from the learner's host; `None` when the
 /// call fails.
 fn status(ns: &str, ca: &Path) -> Option<pb::StatusResponse> {
-    let ca = std::fs::read(ca).unwrap();
+    let opts = herd_wire::ConnectOptions {
+        url: format!("https://{LEARNER_IP}:50051"),
+        token: Some(TOKEN.into()),
+        tls_ca: Some(ca.to_path_buf()),
+        connect_timeout: Some(Duration::from_secs(2)),
+        request_timeout: Some(Duration::from_secs(3)),
+        ..Default::default()
+    };
     on_host(ns, move || {
         let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
         rt.block_on(async {
-            let tls = tonic::transport::ClientTlsConfig::new()
-                .ca_certificate(tonic::transport::Certificate::from_pem(ca));
-            let ch = tonic::transport::Endpoint::from_shared(format!("https://{LEARNER_IP}:50051"))
-                .ok()?
-                .tls_config(tls)
-                .ok()?
-                .connect_timeout(Duration::from_secs(2))
-                .timeout(Duration::from_secs(3))
-                .connect()
-                .await
-                .ok()?;
-            let token: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().ok()?;
-            let mut c =
-                pb::learner_client::LearnerClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
-                    r.metadata_mut().insert("authorization", token.clone());
-                    Ok(r)
-                });
+            let mut c = herd_wire::connect(&opts).await.ok()?;
             Some(c.status(pb::StatusRequest {}).await.ok()?.into_inner())
         })
     })

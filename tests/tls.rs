@@ -36,17 +36,19 @@ fn actor_trains_over_tls() {
     );
 
     let rt = rt();
-    let tls = tonic::transport::ClientTlsConfig::new()
-        .ca_certificate(tonic::transport::Certificate::from_pem(std::fs::read(&cert).unwrap()))
-        .domain_name("localhost");
+    let tls = herd_wire::ConnectOptions {
+        url: url.clone(),
+        tls_ca: Some(cert.clone()),
+        tls_domain: Some("localhost".into()),
+        ..Default::default()
+    };
     let mut c = {
-        let ep = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().tls_config(tls).unwrap();
         let mut ch = None;
         wait_for(Duration::from_secs(30), "the TLS learner to accept", || {
-            ch = rt.block_on(ep.connect()).ok();
+            ch = rt.block_on(herd_wire::connect(&tls)).ok();
             ch.is_some()
         });
-        pb::learner_client::LearnerClient::new(ch.unwrap())
+        ch.unwrap()
     };
     wait_for(Duration::from_secs(60), "training over TLS", || {
         let s = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
@@ -54,11 +56,12 @@ fn actor_trains_over_tls() {
     });
     // Plaintext HTTP/2 to a TLS port fails.
     let plain = rt.block_on(async {
-        let ch = tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{port}"))?
-            .connect_timeout(Duration::from_secs(2))
-            .connect()
-            .await?;
-        let mut c = pb::learner_client::LearnerClient::new(ch);
+        let opts = herd_wire::ConnectOptions {
+            url: format!("http://127.0.0.1:{port}"),
+            connect_timeout: Some(Duration::from_secs(2)),
+            ..Default::default()
+        };
+        let mut c = herd_wire::connect(&opts).await?;
         Ok::<_, Box<dyn std::error::Error>>(c.status(pb::StatusRequest {}).await?)
     });
     assert!(plain.is_err(), "a plaintext call to the TLS port must fail");

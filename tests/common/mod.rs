@@ -123,14 +123,22 @@ pub(crate) fn rt() -> tokio::runtime::Runtime {
 }
 
 /// A client, retrying the connection until the learner accepts (readiness), up to 30 s.
-pub(crate) fn client(
-    rt: &tokio::runtime::Runtime,
-    url: &str,
-) -> pb::learner_client::LearnerClient<tonic::transport::Channel> {
+pub(crate) fn client(rt: &tokio::runtime::Runtime, url: &str) -> herd_wire::Client {
+    client_with(rt, url, None)
+}
+
+/// A client whose calls carry `token`, through herd's one connector, retrying the connection
+/// until the learner accepts (readiness), up to 30 s.
+pub(crate) fn client_with(rt: &tokio::runtime::Runtime, url: &str, token: Option<&str>) -> herd_wire::Client {
+    let opts = herd_wire::ConnectOptions {
+        url: url.to_string(),
+        token: token.map(str::to_string),
+        ..Default::default()
+    };
     let end = Instant::now() + Duration::from_secs(30);
     loop {
-        match rt.block_on(pb::learner_client::LearnerClient::connect(url.to_string())) {
-            Ok(c) => return c.max_decoding_message_size(256 << 20).max_encoding_message_size(256 << 20),
+        match rt.block_on(herd_wire::connect(&opts)) {
+            Ok(c) => return c,
             Err(e) if Instant::now() < end => {
                 let _ = e;
                 std::thread::sleep(Duration::from_millis(50));
@@ -141,10 +149,7 @@ pub(crate) fn client(
 }
 
 /// The learner's status.
-pub(crate) fn status(
-    rt: &tokio::runtime::Runtime,
-    c: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
-) -> pb::StatusResponse {
+pub(crate) fn status(rt: &tokio::runtime::Runtime, c: &mut herd_wire::Client) -> pb::StatusResponse {
     rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner()
 }
 

@@ -129,10 +129,7 @@ pub(crate) fn stepping_loop(
         r.clear();
         for _ in 0..t {
             r.obs.extend_from_slice(venv.obs());
-            let noise = match &mut pink {
-                Some(p) => Some(p.next(&mut rng)),
-                None => None,
-            };
+            let noise = pink.as_mut().map(|p| p.next(&mut rng));
             if random_steps_left > 0 {
                 random_actions(&space, b, &mut rng, noise, &mut act)?;
                 random_steps_left -= 1;

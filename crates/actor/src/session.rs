@@ -31,6 +31,7 @@ async fn connect(opts: &ActorOptions) -> Result<herd_wire::Client> {
         tls_ca: opts.tls_ca.clone(),
         tls_domain: None,
         connect_timeout: Some(Duration::from_secs(5)),
+        request_timeout: None,
         keepalive: Some((Duration::from_secs(5), Duration::from_secs(10))),
     };
     Ok(herd_wire::connect(&c).await?)

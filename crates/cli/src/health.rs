@@ -44,6 +44,7 @@ pub(crate) fn check(args: &HealthArgs) -> Result<()> {
         tls_ca: args.tls_ca.clone(),
         tls_domain: args.tls_domain.clone(),
         connect_timeout: Some(timeout),
+        request_timeout: Some(timeout),
         ..Default::default()
     };
     let status = rt.block_on(async {

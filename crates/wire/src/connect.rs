@@ -25,6 +25,8 @@ pub struct ConnectOptions {
     pub tls_domain: Option<String>,
     /// Timeout for establishing the connection (default 5 s).
     pub connect_timeout: Option<Duration>,
+    /// Timeout of every call (none: calls may last as long as the stream does).
+    pub request_timeout: Option<Duration>,
     /// HTTP/2 keepalive pings: interval and timeout (the actor uses them to notice a lost link).
     pub keepalive: Option<(Duration, Duration)>,
 }
@@ -64,6 +66,9 @@ pub async fn channel(opts: &ConnectOptions) -> Result<Channel> {
     let mut ep = Endpoint::from_shared(opts.url.clone())
         .map_err(|e| err(format!("invalid URL ({e})")))?
         .connect_timeout(opts.connect_timeout.unwrap_or(Duration::from_secs(5)));
+    if let Some(t) = opts.request_timeout {
+        ep = ep.timeout(t);
+    }
     if let Some((interval, timeout)) = opts.keepalive {
         ep = ep.http2_keep_alive_interval(interval).keep_alive_timeout(timeout).keep_alive_while_idle(true);
     }
