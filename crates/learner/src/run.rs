@@ -140,7 +140,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         .max_encoding_message_size(max.max(64 << 20));
     let on_reject = {
         let shared = shared.clone();
-        move || shared.state().reject("unauthenticated")
+        move || shared.server_counts().reject("unauthenticated")
     };
     let grpc = tonic::service::interceptor::InterceptedService::new(
         grpc,

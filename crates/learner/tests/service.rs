@@ -129,7 +129,7 @@ async fn valid_rollouts_are_enqueued_and_stale_ones_acked_as_dropped() {
     let first = s.queue.recv().await.unwrap();
     assert_eq!((first.sequence, first.policy_version, first.t, first.b), (0, 5, T, B));
     assert_eq!(s.queue.recv().await.unwrap().sequence, 2);
-    let st = s.shared.state().clone();
+    let st = s.shared.snapshot();
     assert_eq!(st.rollouts_accepted, 2);
     assert_eq!(st.rejected.get("stale"), Some(&1));
 }
@@ -155,7 +155,7 @@ async fn a_malformed_or_future_rollout_ends_the_stream_with_invalid_argument() {
     let out = stream(&mut s.client, vec![wrong_run]).await;
     assert_eq!(out[0].as_ref().unwrap_err().code(), tonic::Code::FailedPrecondition);
 
-    let st = s.shared.state().clone();
+    let st = s.shared.snapshot();
     assert_eq!(st.rollouts_accepted, 0);
     for reason in ["non_finite", "future_version", "wrong_run_id"] {
         assert_eq!(st.rejected.get(reason), Some(&1), "{reason}: {:?}", st.rejected);

@@ -59,7 +59,7 @@ fn rollouts_become_updates_weights_and_a_final_checkpoint() {
     }
     assert_eq!(fed, 4096 / per_rollout, "the budget is counted in trained environment steps");
     {
-        let st = s.shared.state();
+        let st = s.shared.snapshot();
         assert_eq!(st.env_steps, 4096);
         assert_eq!(st.rollouts_trained, fed);
         assert_eq!(st.updates, fed / 2, "one update per batch_rollouts = 2 rollouts");
@@ -97,7 +97,7 @@ fn a_rollout_too_many_versions_old_is_dropped_as_stale_and_not_trained() {
     let mut old = random_rollout(&mut venv, t, &mut rng, 3).unwrap();
     old.policy_version = 1;
     s.trainer.on_rollout(old, 0).unwrap();
-    let st = s.shared.state().clone();
+    let st = s.shared.snapshot();
     assert_eq!(st.rollouts_trained, 3);
     assert_eq!(st.rejected.get("stale"), Some(&1));
     assert_eq!(st.env_steps, 3 * (t * b) as u64);

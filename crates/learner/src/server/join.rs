@@ -54,15 +54,15 @@ pub fn join(
         )));
     }
     let actor_id = {
-        let mut st = shared.state();
-        let id = st.next_actor_id;
-        st.next_actor_id += 1;
+        let mut counts = shared.server_counts();
+        let id = counts.next_actor_id;
+        counts.next_actor_id += 1;
         id
     };
     let t = template;
     let epsilon = t.hints.ape_x.map_or(0.0, |a| a.epsilon_of(actor_id));
     let random_steps = {
-        let left = t.hints.learning_starts.saturating_sub(shared.state().env_steps);
+        let left = t.hints.learning_starts.saturating_sub(shared.env_steps());
         let per_step = t.num_envs as u64 * t.actors.max(1) as u64;
         left.div_ceil(per_step.max(1))
     };
@@ -133,7 +133,7 @@ mod tests {
         assert_eq!((a.actor_id, b.actor_id), (0, 1));
         assert_ne!(a.seed, b.seed);
         assert_eq!(a.run_id, "run");
-        assert_eq!(shared.state().next_actor_id, 2);
+        assert_eq!(shared.server_counts().next_actor_id, 2);
         let arch = PolicyArchitecture::try_from(a.policy.as_ref().unwrap()).unwrap();
         assert_eq!(arch, t.policy);
     }
@@ -145,7 +145,7 @@ mod tests {
             .unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("protocol version mismatch"), "{e}");
-        assert_eq!(shared.state().next_actor_id, 0, "no id is spent on a refused actor");
+        assert_eq!(shared.server_counts().next_actor_id, 0, "no id is spent on a refused actor");
     }
 
     #[test]

@@ -58,7 +58,7 @@ impl pb::learner_server::Learner for LearnerService {
                         } else {
                             "stream_error"
                         };
-                        svc.shared.state().reject(reason);
+                        svc.shared.server_counts().reject(reason);
                         tracing::warn!(%status, reason, "rollout stream failed");
                         let _ = tx.send(Err(status)).await;
                         break;
@@ -70,7 +70,7 @@ impl pb::learner_server::Learner for LearnerService {
                 let rollout = match svc.shape.validate(&msg) {
                     Ok(r) => r,
                     Err(rej) => {
-                        svc.shared.state().reject(rej.reason);
+                        svc.shared.server_counts().reject(rej.reason);
                         tracing::warn!(actor = msg.actor_id, reason = rej.reason, "{}", rej.message);
                         let _ = tx.send(Err(rej.status())).await;
                         break;
@@ -86,7 +86,7 @@ impl pb::learner_server::Learner for LearnerService {
                 match svc.shared.age(rollout.policy_version) {
                     Age::Fresh { .. } => {}
                     Age::Future { newest } => {
-                        svc.shared.state().reject("future_version");
+                        svc.shared.server_counts().reject("future_version");
                         let status = Status::invalid_argument(format!(
                             "rollout policy_version {} is newer than the learner's {newest}",
                             rollout.policy_version
@@ -96,7 +96,7 @@ impl pb::learner_server::Learner for LearnerService {
                     }
                     Age::Stale => {
                         // Valid but too old to learn from: dropped and counted, the stream goes on.
-                        svc.shared.state().reject("stale");
+                        svc.shared.server_counts().reject("stale");
                         if tx.send(Ok(ack(false, "stale"))).await.is_err() {
                             break;
                         }
@@ -116,7 +116,7 @@ impl pb::learner_server::Learner for LearnerService {
                     }
                     break;
                 }
-                svc.shared.state().rollouts_accepted += 1;
+                svc.shared.server_counts().rollouts_accepted += 1;
                 if tx.send(Ok(ack(true, ""))).await.is_err() {
                     break;
                 }
@@ -171,7 +171,7 @@ impl pb::learner_server::Learner for LearnerService {
 /// The `Status` answer.
 pub fn status_response(shared: &Shared) -> pb::StatusResponse {
     let wall = shared.wall_seconds();
-    let st = shared.state().clone();
+    let st = shared.snapshot();
     let live = shared.live().clone();
     pb::StatusResponse {
         run_id: st.run_id.clone(),

@@ -223,10 +223,11 @@ impl Trainer {
         let shared = &self.shared;
         let mut st = self.boundary.state.clone();
         st.wall_seconds_before = shared.wall_seconds();
-        // Counters that only grow (rejections, accepted rollouts) are taken as of now.
+        // Counters that only grow (rejections, accepted rollouts, actor ids: the server's and
+        // the trainer's merged) are taken as of now.
         {
-            let now = shared.state();
-            st.rejected = now.rejected.clone();
+            let now = shared.snapshot();
+            st.rejected = now.rejected;
             st.rollouts_accepted = now.rollouts_accepted;
             st.next_actor_id = now.next_actor_id;
             st.weights_version = now.weights_version;
@@ -307,7 +308,6 @@ mod tests {
     use herd_core::HerdRng;
     use herd_wire::pb;
     use rand::SeedableRng;
-    use std::sync::atomic::AtomicU64;
 
     /// A resumed IMPALA run (1000 steps and 50 updates before) trained on three rollouts of
     /// 4 × 8 steps to its budget, under a recorder of its own: what `/metrics` would serve.
@@ -322,18 +322,22 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let algo = crate::algorithm::build(&cfg).unwrap();
-        let shared = Arc::new(Shared {
-            max_policy_lag: cfg.learner.max_policy_lag,
-            weights_version: AtomicU64::new(1),
+        // The checkpoint's totals, including what the service counted at the boundary.
+        let mut resumed = RunState {
+            env_steps: 1000,
+            updates: 50,
+            weights_version: 1,
+            rollouts_accepted: 3,
             ..Default::default()
-        });
-        {
-            // The checkpoint's totals, and what the service counted at the boundary.
-            let mut st = shared.state();
-            (st.env_steps, st.updates, st.weights_version) = (1000, 50, 1);
-            st.rollouts_accepted = 3;
-            st.reject("unauthenticated");
-        }
+        };
+        resumed.reject("unauthenticated");
+        let shared = Arc::new(Shared::new(
+            &cfg.env_id,
+            cfg.algo.name(),
+            cfg.learner.max_policy_lag,
+            resumed,
+            Vec::new(),
+        ));
         let (publisher, _weights) = Publisher::new(pb::Weights::new(1, algo.actor_weights().unwrap()));
         let recorder = prom::builder().unwrap().build_recorder();
         let handle = recorder.handle();

@@ -52,8 +52,8 @@ pub(crate) fn report(
     reporter.last_time = Instant::now();
     reporter.last_steps = env_steps;
     let (mean_ret, episodes, accepted, trained, rejected) = {
-        let st = shared.state();
-        (st.mean_recent_return(), st.episodes, st.rollouts_accepted, st.rollouts_trained, st.rejected.clone())
+        let st = shared.snapshot();
+        (st.mean_recent_return(), st.episodes, st.rollouts_accepted, st.rollouts_trained, st.rejected)
     };
     let lag_mean = {
         let mut live = shared.live();

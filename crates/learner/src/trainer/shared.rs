@@ -1,17 +1,44 @@
 //! The state the server, the trainer and `Status` share: the run's counters, the live figures,
 //! the newest weights version and the stop flags.
+//!
+//! Each counter has one writer. The trainer owns the run's training counters ([`RunState`]:
+//! steps, updates, episodes, the weights version, and what it drops when a rollout's turn
+//! comes); the server owns what happens at the boundary ([`ServerCounts`]: actor ids issued,
+//! rollouts accepted into the queue, rejections and unauthenticated calls). Readers (`Status`,
+//! the reports, checkpoints) see the two merged by [`Shared::snapshot`].
 
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
 
+use std::collections::BTreeMap;
+
 use super::state::{LiveStats, RunState};
+
+/// What the server counts at the boundary, before a rollout reaches the trainer.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ServerCounts {
+    /// The next actor id `Join` hands out.
+    pub next_actor_id: u64,
+    /// Rollouts accepted into the training queue.
+    pub rollouts_accepted: u64,
+    /// Rollouts refused or dropped at the boundary, and calls refused, by reason.
+    pub rejected: BTreeMap<String, u64>,
+}
+
+impl ServerCounts {
+    /// Counts a rejection.
+    pub fn reject(&mut self, reason: &str) {
+        *self.rejected.entry(reason.to_string()).or_default() += 1;
+    }
+}
 
 /// State shared by the service, the trainer and `Status`.
 #[derive(Debug, Default)]
 pub struct Shared {
-    pub(crate) state: Mutex<RunState>,
-    pub(crate) live: Mutex<LiveStats>,
+    state: Mutex<RunState>,
+    server: Mutex<ServerCounts>,
+    live: Mutex<LiveStats>,
     /// `learner.max_policy_lag`: older rollouts are stale.
     pub max_policy_lag: u64,
     /// Version of the newest published weights.
@@ -45,9 +72,18 @@ impl Shared {
         state: RunState,
         actor_resume: Vec<u8>,
     ) -> Self {
+        // A checkpoint holds the merged counters: the server's go back to it, and
+        // the trainer's rejections start from none (they are summed when read).
+        let mut state = state;
+        let server = ServerCounts {
+            next_actor_id: state.next_actor_id,
+            rollouts_accepted: state.rollouts_accepted,
+            rejected: std::mem::take(&mut state.rejected),
+        };
         Self {
             weights_version: AtomicU64::new(state.weights_version),
             state: Mutex::new(state),
+            server: Mutex::new(server),
             live: Mutex::new(LiveStats::default()),
             max_policy_lag,
             connected: AtomicU32::new(0),
@@ -60,9 +96,32 @@ impl Shared {
         }
     }
 
-    /// The run's counters (never held across an `.await`).
-    pub fn state(&self) -> MutexGuard<'_, RunState> {
+    /// The trainer's counters, for the trainer to write (never held across an `.await`).
+    pub(crate) fn state(&self) -> MutexGuard<'_, RunState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The server's counters, for the server to write (never held across an `.await`).
+    pub fn server_counts(&self) -> MutexGuard<'_, ServerCounts> {
+        self.server.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Environment steps trained on so far.
+    pub fn env_steps(&self) -> u64 {
+        self.state().env_steps
+    }
+
+    /// The run's counters as one [`RunState`]: the trainer's, with the server's actor ids,
+    /// accepted rollouts and rejections merged in (rejections summed by reason).
+    pub fn snapshot(&self) -> RunState {
+        let mut st = self.state().clone();
+        let b = self.server_counts().clone();
+        st.next_actor_id = b.next_actor_id;
+        st.rollouts_accepted = b.rollouts_accepted;
+        for (reason, n) in b.rejected {
+            *st.rejected.entry(reason).or_default() += n;
+        }
+        st
     }
 
     pub(crate) fn live(&self) -> MutexGuard<'_, LiveStats> {
@@ -106,4 +165,47 @@ pub enum Age {
         /// The newest version there is.
         newest: u64,
     },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_checkpoints_counters_split_between_their_writers_and_merge_back() {
+        let mut saved =
+            RunState { env_steps: 900, next_actor_id: 4, rollouts_accepted: 10, ..Default::default() };
+        saved.reject("stale");
+        saved.reject("stale");
+        saved.reject("malformed");
+        let shared = Shared::new("CartPole-v1", "impala", 3, saved.clone(), Vec::new());
+        assert_eq!(shared.snapshot(), saved, "a resumed run reports what it saved");
+        assert_eq!(shared.server_counts().rollouts_accepted, 10);
+        assert!(shared.state().rejected.is_empty(), "the trainer's own rejections start from none");
+        // Each writer counts its own; the snapshot sums them.
+        shared.server_counts().reject("stale");
+        shared.server_counts().rollouts_accepted += 1;
+        shared.state().reject("stale");
+        shared.state().reject("non_finite_gradients");
+        let s = shared.snapshot();
+        assert_eq!(s.rejected.get("stale"), Some(&4));
+        assert_eq!(s.rejected.get("malformed"), Some(&1));
+        assert_eq!(s.rejected.get("non_finite_gradients"), Some(&1));
+        assert_eq!((s.rollouts_accepted, s.next_actor_id, s.env_steps), (11, 4, 900));
+    }
+
+    #[test]
+    fn the_staleness_rule() {
+        let shared = Shared::new(
+            "CartPole-v1",
+            "impala",
+            3,
+            RunState { weights_version: 10, ..Default::default() },
+            Vec::new(),
+        );
+        assert_eq!(shared.age(10), Age::Fresh { lag: 0 });
+        assert_eq!(shared.age(7), Age::Fresh { lag: 3 });
+        assert_eq!(shared.age(6), Age::Stale);
+        assert_eq!(shared.age(11), Age::Future { newest: 10 });
+    }
 }

@@ -8,7 +8,10 @@ use serde::{Deserialize, Serialize};
 /// Episodes the "final mean return" and the solved rule average over.
 pub const RECENT_EPISODES: usize = 20;
 
-/// Counters of a run, saved in every checkpoint.
+/// Counters of a run, saved in every checkpoint. While the run goes on, the trainer writes its
+/// own copy; `next_actor_id`, `rollouts_accepted` and the boundary's share of `rejected` are
+/// the server's ([`super::shared::ServerCounts`]) and are merged in by
+/// [`super::shared::Shared::snapshot`] for `Status`, reports and checkpoints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct RunState {
     /// Identifies the run; kept across resumes.

@@ -53,7 +53,7 @@ pub(super) fn write_summary(run_dir: &Path, summary: &Summary) -> Result<()> {
 
 pub(super) fn summarize(shared: &Shared) -> Summary {
     let wall = shared.wall_seconds();
-    let st = shared.state().clone();
+    let st = shared.snapshot();
     Summary {
         run_id: st.run_id.clone(),
         env_id: shared.env_id.clone(),
