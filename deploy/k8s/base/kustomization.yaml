@@ -18,7 +18,7 @@ resources:
   - learner-job.yaml
   - actors-job.yaml
 
-# The training config (the CartPole preset; see crates/learner/src/config.rs for every key).
+# The training config (the CartPole preset; see crates/learner/src/config/ for every key).
 # The name gets a content hash, so a changed config rolls out with new pods.
 configMapGenerator:
   - name: herd-config
