@@ -353,6 +353,6 @@ mod tests {
             obs_dim: 4,
             action_space: Space::Discrete { n: 2 },
         };
-        assert_eq!(shape.validate(&w).unwrap(), r, "validate inverts rollout_to_wire");
+        assert_eq!(shape.validate(w).unwrap(), r, "validate inverts rollout_to_wire");
     }
 }

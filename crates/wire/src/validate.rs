@@ -61,8 +61,9 @@ fn finite(field: &str, v: &[f32]) -> Result<(), Rejection> {
 }
 
 impl RolloutShape {
-    /// Validates a wire rollout against this run's shapes.
-    pub fn validate(&self, r: &pb::Rollout) -> Result<Rollout, Rejection> {
+    /// Validates a wire rollout against this run's shapes. It takes the message: each tensor is
+    /// decoded once into the rollout's buffers, and the actor state moves over uncopied.
+    pub fn validate(&self, r: pb::Rollout) -> Result<Rollout, Rejection> {
         if r.run_id != self.run_id {
             return Err(Rejection::new(
                 Code::FailedPrecondition,
@@ -78,10 +79,10 @@ impl RolloutShape {
                 format!("T × B is {t} × {b}, this run uses {} × {}", self.t, self.b),
             ));
         }
-        let need = |f: &Option<pb::Tensor>, name: &str| -> Result<pb::Tensor, Rejection> {
-            f.clone()
+        fn need<'a>(f: &'a Option<pb::Tensor>, name: &str) -> Result<&'a pb::Tensor, Rejection> {
+            f.as_ref()
                 .ok_or_else(|| Rejection::new(Code::InvalidArgument, "malformed", format!("{name}: missing")))
-        };
+        }
         let mut obs = Vec::new();
         need(&r.observations, "observations")?
             .f32_into("observations", &[t + 1, b, o], &mut obs)
@@ -171,7 +172,7 @@ impl RolloutShape {
             truncated,
             truncated_final_obs: final_obs,
             episodes,
-            actor_state: r.actor_state.clone(),
+            actor_state: r.actor_state,
         })
     }
 }

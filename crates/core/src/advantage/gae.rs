@@ -93,8 +93,8 @@ impl<F: Float> GaeOutput<F> {
 /// [`HerdError::InvalidParameter`] for γ or λ outside [0, 1].
 pub fn gae<F: Float>(input: &GaeInput<'_, F>, params: &GaeParams, out: &mut GaeOutput<F>) -> Result<()> {
     let n = check_shapes(input, out)?;
-    let gamma: F = unit(params.gamma, "gamma")?;
-    let gl = gamma * unit(params.lambda, "lambda")?;
+    let gamma: F = super::unit_param(OP, "gamma", params.gamma)?;
+    let gl = gamma * super::unit_param::<F>(OP, "lambda", params.lambda)?;
     if n == 0 {
         return Ok(());
     }
@@ -208,16 +208,4 @@ fn check_shapes<F>(input: &GaeInput<'_, F>, out: &GaeOutput<F>) -> Result<usize>
         ));
     }
     Ok(n)
-}
-
-/// A parameter that must lie in [0, 1], converted to F.
-fn unit<F: Float>(x: f64, name: &'static str) -> Result<F> {
-    match F::from(x) {
-        Some(v) if (0.0..=1.0).contains(&x) => Ok(v),
-        _ => {
-            Err(HerdError::InvalidParameter {
-                op: OP, name, value: x.to_string(), allowed: "0 ≤ value ≤ 1"
-            })
-        }
-    }
 }

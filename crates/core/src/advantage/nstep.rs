@@ -142,17 +142,7 @@ pub fn nstep<F: Float>(
     if params.n == 0 {
         return Err(HerdError::InvalidParameter { op: OP, name: "n", value: "0".into(), allowed: "n ≥ 1" });
     }
-    let gamma: F = match F::from(params.gamma) {
-        Some(g) if (0.0..=1.0).contains(&params.gamma) => g,
-        _ => {
-            return Err(HerdError::InvalidParameter {
-                op: OP,
-                name: "gamma",
-                value: params.gamma.to_string(),
-                allowed: "0 ≤ γ ≤ 1",
-            });
-        }
-    };
+    let gamma: F = super::unit_param(OP, "gamma", params.gamma)?;
     // One scalar walk per transition, O(T·B·n): n is small and episode ends are rare, so the
     // early exit predicts well. Row-vectorised versions with per-lane masks measured slower
     // (60–100 µs against 50 µs for f32 2048×8, n = 3).

@@ -61,17 +61,7 @@ pub fn bootstrap_truncated<F: Float>(
     input: &TruncationInput<'_, F>,
     params: &TruncationParams,
 ) -> Result<()> {
-    let gamma = match F::from(params.gamma) {
-        Some(g) if (0.0..=1.0).contains(&params.gamma) => g,
-        _ => {
-            return Err(HerdError::InvalidParameter {
-                op: OP,
-                name: "gamma",
-                value: params.gamma.to_string(),
-                allowed: "0 ≤ γ ≤ 1",
-            });
-        }
-    };
+    let gamma: F = super::unit_param(OP, "gamma", params.gamma)?;
     let n = rewards.len();
     if input.truncated_only.len() != n || input.final_values.len() != n {
         return Err(HerdError::shape(

@@ -282,14 +282,7 @@ struct Kernel<F> {
 impl<F: AdvFloat> Kernel<F> {
     fn new(params: &VTraceParams) -> Result<Self> {
         let lambda = params.lambda;
-        if !(0.0..=1.0).contains(&lambda) {
-            return Err(HerdError::InvalidParameter {
-                op: OP,
-                name: "lambda",
-                value: lambda.to_string(),
-                allowed: "0 ≤ λ ≤ 1",
-            });
-        }
+        super::unit_param::<F>(OP, "lambda", lambda)?;
         let clip = |name: &'static str, c: Option<f64>| -> Result<F> {
             match c {
                 None => Ok(F::infinity()),

@@ -67,17 +67,18 @@ impl pb::learner_server::Learner for LearnerService {
                 let version = svc.shared.weights_version.load(Ordering::Acquire);
                 let finished = svc.shared.budget_reached.load(Ordering::Acquire);
                 let stopping = svc.shared.finished.load(Ordering::Acquire);
-                let rollout = match svc.shape.validate(&msg) {
+                let (sequence, actor) = (msg.sequence, msg.actor_id);
+                let rollout = match svc.shape.validate(msg) {
                     Ok(r) => r,
                     Err(rej) => {
                         svc.shared.server_counts().reject(rej.reason);
-                        tracing::warn!(actor = msg.actor_id, reason = rej.reason, "{}", rej.message);
+                        tracing::warn!(actor, reason = rej.reason, "{}", rej.message);
                         let _ = tx.send(Err(rej.status())).await;
                         break;
                     }
                 };
                 let ack = |accepted: bool, reason: &str| pb::RolloutAck {
-                    sequence: msg.sequence,
+                    sequence,
                     accepted,
                     reason: reason.to_string(),
                     weights_version: version,

@@ -44,7 +44,8 @@ pub enum Progress {
     BudgetReached,
 }
 
-/// The state a checkpoint takes: the counters and the actor state as of the last boundary.
+/// The counters and the actor state as of the last boundary, kept while the algorithm holds a
+/// half-gathered batch (a checkpoint taken then must not count the rollouts in it).
 #[derive(Debug, Clone, Default)]
 struct Boundary {
     state: RunState,
@@ -62,7 +63,9 @@ pub struct Trainer {
     config_toml: String,
     reporter: Reporter,
     last_ckpt: Instant,
-    boundary: Boundary,
+    /// `Some` only between an offer that opened a batch and the update that trains it; at a
+    /// boundary the current counters are the checkpoint's, so nothing is copied per rollout.
+    boundary: Option<Boundary>,
     /// Version of the newest weights that differ from the ones before (an update happened).
     last_update_version: u64,
     metrics: LearnMetrics,
@@ -80,10 +83,6 @@ impl Trainer {
         let config_toml = cfg.to_toml()?;
         let mut reporter = Reporter::new(&run_dir)?;
         reporter.last_steps = shared.state().env_steps;
-        let boundary = Boundary {
-            state: shared.state().clone(),
-            actor_state: shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone(),
-        };
         let last_update_version = shared.weights_version.load(Ordering::Acquire);
         Ok(Self {
             algo,
@@ -94,7 +93,7 @@ impl Trainer {
             config_toml,
             reporter,
             last_ckpt: Instant::now(),
-            boundary,
+            boundary: None,
             last_update_version,
             metrics: LearnMetrics::default(),
         })
@@ -117,9 +116,21 @@ impl Trainer {
             before_last_update: r.policy_version < self.last_update_version,
         };
         let steps = r.env_steps();
-        let episodes = r.episodes.clone();
-        let actor_state = if deterministic { Some(r.actor_state.clone()) } else { None };
-        match self.algo.offer(r, age)? {
+        // The algorithms train on the transitions; the run's episodes and the actor's state are
+        // the trainer's to keep, so they are taken, not copied.
+        let mut r = r;
+        let episodes = std::mem::take(&mut r.episodes);
+        let actor_state = std::mem::take(&mut r.actor_state);
+        let intake = self.algo.offer(r, age)?;
+        if self.boundary.is_none() && !self.algo.at_boundary() {
+            // This rollout opened a batch: the counters as they stand (before it) are the last
+            // boundary's.
+            self.boundary = Some(Boundary {
+                state: shared.state().clone(),
+                actor_state: shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone(),
+            });
+        }
+        match intake {
             Intake::Dropped(reason) => {
                 shared.state().reject(reason);
                 if !deterministic {
@@ -151,8 +162,8 @@ impl Trainer {
                     }
                 }
                 drop(st);
-                if let Some(a) = actor_state {
-                    *shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()) = a;
+                if deterministic {
+                    *shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()) = actor_state;
                 }
             }
         }
@@ -182,7 +193,6 @@ impl Trainer {
         };
         if let Some(t) = &trained {
             self.metrics = t.metrics;
-            shared.live().last = self.metrics;
         }
         let every = self.cfg.learner.publish_every as u64;
         let publish = trained
@@ -197,8 +207,7 @@ impl Trainer {
             }
         }
         if self.algo.at_boundary() {
-            self.boundary.state = shared.state().clone();
-            self.boundary.actor_state = shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            self.boundary = None;
         }
         let dt = self.reporter.last_time.elapsed().as_secs_f64();
         if dt >= 1.0 || done {
@@ -221,7 +230,13 @@ impl Trainer {
     /// A checkpoint as of the last boundary.
     fn save(&self) -> Result<()> {
         let shared = &self.shared;
-        let mut st = self.boundary.state.clone();
+        let (mut st, actor_state) = match &self.boundary {
+            Some(b) => (b.state.clone(), b.actor_state.clone()),
+            None => (
+                shared.state().clone(),
+                shared.actor_resume.lock().unwrap_or_else(|p| p.into_inner()).clone(),
+            ),
+        };
         st.wall_seconds_before = shared.wall_seconds();
         // Counters that only grow (rejections, accepted rollouts, actor ids: the server's and
         // the trainer's merged) are taken as of now.
@@ -233,14 +248,8 @@ impl Trainer {
             st.weights_version = now.weights_version;
         }
         let keep = self.cfg.learner.keep_checkpoints as usize;
-        let dir = checkpoint::write(
-            &self.run_dir,
-            &self.algo.save()?,
-            &st,
-            &self.boundary.actor_state,
-            &self.config_toml,
-            keep,
-        )?;
+        let dir =
+            checkpoint::write(&self.run_dir, &self.algo.save()?, &st, &actor_state, &self.config_toml, keep)?;
         tracing::info!(checkpoint = %dir.display(), "checkpoint written");
         Ok(())
     }

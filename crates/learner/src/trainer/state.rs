@@ -82,8 +82,6 @@ impl RunState {
 pub struct LiveStats {
     /// Environment steps per second over the last reporting window.
     pub sps: f64,
-    /// Actors with an open rollout stream.
-    pub connected_actors: u32,
     /// Rollouts waiting in the trainer's queue.
     pub queue_depth: u32,
     /// Sum of the policy lags of the rollouts trained since the last report.
@@ -92,8 +90,6 @@ pub struct LiveStats {
     pub lag_count: u64,
     /// The largest policy lag seen.
     pub lag_max: u64,
-    /// The metrics of the newest update.
-    pub last: crate::algorithm::LearnMetrics,
 }
 
 #[cfg(test)]
