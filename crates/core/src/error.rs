@@ -14,6 +14,24 @@ pub enum HerdError {
     #[error("unknown environment id {id:?}; registered ids: {known}")]
     UnknownEnv { id: String, known: String },
 
+    /// An environment id registered twice.
+    #[error("environment id {id:?} is already registered")]
+    DuplicateEnv { id: String },
+
+    /// A space herd cannot train on (Dict, Tuple, Text, Graph, …), or one that does not fit
+    /// its use; `hint` says what to do instead.
+    #[error("{env}: unsupported {role} space {space}: {hint}")]
+    UnsupportedSpace { env: String, role: &'static str, space: String, hint: String },
+
+    /// An environment failed while it was made, reset or stepped (for the Gymnasium bridge:
+    /// the Python exception with its traceback). Not a transient fault: the actor stops.
+    #[error("environment {env}: {message}")]
+    EnvFailed { env: String, message: String },
+
+    /// A vectorised environment's state could not be captured or restored.
+    #[error("environment snapshot: {0}")]
+    Snapshot(String),
+
     /// A discrete action outside `0..n`.
     #[error("{env}: action {action} is outside the action space Discrete({n})")]
     ActionOutOfRange { env: &'static str, action: i64, n: usize },

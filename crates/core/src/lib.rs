@@ -29,7 +29,7 @@ pub use advantage::nstep::{NStepInput, NStepOutput, NStepParams, nstep};
 pub use advantage::truncation::{TruncationInput, TruncationParams, bootstrap_truncated};
 pub use advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTraceParams, vtrace};
 pub use env::vec_env::{Actions, EpisodeRecord, VecEnv, VecEnvSnapshot};
-pub use env::{Action, Env, EnvSpec, StepOutcome, make};
+pub use env::{Action, Env, EnvInfo, EnvRegistry, EnvSpec, StepOutcome, VecEnvOptions, VectorEnv, make};
 pub use error::{HerdError, Result};
 pub use loss::impala::{ImpalaLossInput, ImpalaLossOutput, ImpalaLossParams, impala_loss};
 pub use loss::ppo::{PpoLossInput, PpoLossOutput, PpoLossParams, ppo_loss};

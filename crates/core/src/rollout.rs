@@ -1,7 +1,8 @@
 //! One unroll of T steps of B environments in time-major struct-of-arrays form: what an actor
 //! collects and the learner trains on (its wire form, `herd.v1.Rollout`, is herd-wire's).
 
-use crate::env::vec_env::{Actions, VecEnv};
+use crate::env::VectorEnv;
+use crate::env::vec_env::Actions;
 use crate::policy::{ActBatch, random_actions};
 use crate::{HerdRng, Result, Space};
 
@@ -103,7 +104,7 @@ impl Rollout {
     /// truncated and not terminated, and the episodes completed. The observations the actions
     /// were chosen from are the caller's to record (`obs` before each step, and once more after
     /// the last: the bootstrap row), as are the behaviour logits.
-    pub fn step(&mut self, venv: &mut VecEnv, act: &ActBatch) -> Result<()> {
+    pub fn step<V: VectorEnv + ?Sized>(&mut self, venv: &mut V, act: &ActBatch) -> Result<()> {
         self.behaviour_log_probs.extend_from_slice(&act.log_probs);
         match &mut self.actions {
             RolloutActions::Discrete(a) => {
@@ -139,7 +140,12 @@ impl Rollout {
 /// T steps of `venv` with uniformly random actions, as a rollout with sequence `seq` and
 /// policy version 1 (what an actor in its replay warm-up sends; benchmarks and tests use it
 /// for valid rollouts without a policy).
-pub fn random_rollout(venv: &mut VecEnv, t: usize, rng: &mut HerdRng, seq: u64) -> Result<Rollout> {
+pub fn random_rollout<V: VectorEnv + ?Sized>(
+    venv: &mut V,
+    t: usize,
+    rng: &mut HerdRng,
+    seq: u64,
+) -> Result<Rollout> {
     let (b, o) = (venv.num_envs(), venv.obs_dim());
     let space = venv.action_space().clone();
     let mut act = ActBatch::default();

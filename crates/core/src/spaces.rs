@@ -45,6 +45,15 @@ impl Space {
         }
     }
 
+    /// Components of one element as a policy input: a `Box` flattened, a `Discrete(n)` one-hot
+    /// (n).
+    pub fn observation_dim(&self) -> usize {
+        match self {
+            Space::Discrete { n } => *n,
+            Space::Box { shape, .. } => shape.iter().product(),
+        }
+    }
+
     /// `Some(n)` for `Discrete(n)`.
     pub fn discrete_n(&self) -> Option<usize> {
         match self {

@@ -10,6 +10,7 @@
 //! [`crate::VecEnv`] can step thousands of environments into one contiguous buffer.
 
 mod acrobot;
+mod builtin;
 mod cartpole;
 pub(crate) mod fork_join;
 mod mountain_car;
@@ -18,14 +19,17 @@ mod pendulum;
 mod registry;
 mod time_limit;
 pub mod vec_env;
+mod vector;
 
 pub use acrobot::Acrobot;
+pub use builtin::{BUILTINS, ClassicEnv, EnvSpec, GymEnv, make, spec};
 pub use cartpole::CartPole;
 pub use mountain_car::MountainCar;
 pub use mountain_car_continuous::MountainCarContinuous;
 pub use pendulum::Pendulum;
-pub use registry::{ClassicEnv, EnvSpec, GymEnv, REGISTRY, make, spec};
+pub use registry::{EnvInfo, EnvProvider, EnvRegistry, VecEnvOptions};
 pub use time_limit::TimeLimit;
+pub use vector::VectorEnv;
 
 use crate::{Result, Space};
 

@@ -1,0 +1,114 @@
+//! herd's built-in environments: their Gymnasium ids, time limits and solve thresholds
+//! ([`BUILTINS`]), and [`make`], herd's `gym.make` for them. [`super::EnvRegistry::builtin`]
+//! registers every one of them.
+
+use super::{
+    Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome, TimeLimit,
+};
+use crate::{HerdError, Result, Space};
+
+/// What the registry knows about one environment id.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvSpec {
+    /// Gymnasium id.
+    pub id: &'static str,
+    /// Gymnasium's `max_episode_steps` for the id (the `TimeLimit` that `make` applies).
+    pub max_episode_steps: u32,
+    /// The mean episodic return at which herd calls a run solved (Gymnasium's
+    /// `reward_threshold` where it has one; −200 for Pendulum, which has none).
+    pub solve_threshold: f64,
+}
+
+/// Every built-in id, with Gymnasium 1.4.0's time limits.
+pub const BUILTINS: [EnvSpec; 5] = [
+    EnvSpec { id: "CartPole-v1", max_episode_steps: 500, solve_threshold: 475.0 },
+    EnvSpec { id: "Acrobot-v1", max_episode_steps: 500, solve_threshold: -100.0 },
+    EnvSpec { id: "MountainCar-v0", max_episode_steps: 200, solve_threshold: -110.0 },
+    EnvSpec { id: "MountainCarContinuous-v0", max_episode_steps: 999, solve_threshold: 90.0 },
+    EnvSpec { id: "Pendulum-v1", max_episode_steps: 200, solve_threshold: -200.0 },
+];
+
+/// The built-in entry for `id`, or [`HerdError::UnknownEnv`] listing the built-in ids.
+pub fn spec(id: &str) -> Result<&'static EnvSpec> {
+    BUILTINS.iter().find(|s| s.id == id).ok_or_else(|| HerdError::UnknownEnv {
+        id: id.to_string(),
+        known: BUILTINS.iter().map(|s| s.id).collect::<Vec<_>>().join(", "),
+    })
+}
+
+/// Any of herd's built-in environments, unwrapped. An enum rather than a trait object so
+/// that vectorised stepping is statically dispatched and inlined.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub enum ClassicEnv {
+    /// `CartPole-v1`'s dynamics.
+    CartPole(CartPole),
+    /// `Acrobot-v1`'s dynamics.
+    Acrobot(Acrobot),
+    /// `MountainCar-v0`'s dynamics.
+    MountainCar(MountainCar),
+    /// `MountainCarContinuous-v0`'s dynamics.
+    MountainCarContinuous(MountainCarContinuous),
+    /// `Pendulum-v1`'s dynamics.
+    Pendulum(Pendulum),
+}
+
+/// A built-in environment as [`make`] builds it: the physics inside Gymnasium's `TimeLimit`.
+pub type GymEnv = TimeLimit<ClassicEnv>;
+
+/// Builds a built-in environment with its time limit, like `gym.make(id)`. The generator is
+/// seeded from `seed`; `reset(Some(s))` reseeds it as in Gymnasium.
+pub fn make(id: &str, seed: u64) -> Result<GymEnv> {
+    let spec = spec(id)?;
+    let inner = match spec.id {
+        "CartPole-v1" => ClassicEnv::CartPole(CartPole::new(seed)),
+        "Acrobot-v1" => ClassicEnv::Acrobot(Acrobot::new(seed)),
+        "MountainCar-v0" => ClassicEnv::MountainCar(MountainCar::new(seed)),
+        "MountainCarContinuous-v0" => ClassicEnv::MountainCarContinuous(MountainCarContinuous::new(seed)),
+        "Pendulum-v1" => ClassicEnv::Pendulum(Pendulum::new(seed)),
+        other => unreachable!("registry entry {other} has no constructor"),
+    };
+    Ok(TimeLimit::new(inner, spec.max_episode_steps))
+}
+
+macro_rules! delegate {
+    ($self:ident, $e:ident => $body:expr) => {
+        match $self {
+            ClassicEnv::CartPole($e) => $body,
+            ClassicEnv::Acrobot($e) => $body,
+            ClassicEnv::MountainCar($e) => $body,
+            ClassicEnv::MountainCarContinuous($e) => $body,
+            ClassicEnv::Pendulum($e) => $body,
+        }
+    };
+}
+
+impl Env for ClassicEnv {
+    fn id(&self) -> &'static str {
+        delegate!(self, e => e.id())
+    }
+    fn observation_space(&self) -> Space {
+        delegate!(self, e => e.observation_space())
+    }
+    fn action_space(&self) -> Space {
+        delegate!(self, e => e.action_space())
+    }
+    fn obs_dim(&self) -> usize {
+        delegate!(self, e => e.obs_dim())
+    }
+    fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
+        delegate!(self, e => e.reset_into(seed, obs))
+    }
+    #[inline]
+    fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome> {
+        delegate!(self, e => e.step_into(action, obs))
+    }
+    fn observe_into(&self, obs: &mut [f32]) {
+        delegate!(self, e => e.observe_into(obs))
+    }
+    fn state(&self) -> Vec<f64> {
+        delegate!(self, e => e.state())
+    }
+    fn set_state(&mut self, state: &[f64]) -> Result<()> {
+        delegate!(self, e => e.set_state(state))
+    }
+}
