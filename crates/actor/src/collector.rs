@@ -6,8 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use herd_core::env::GymEnv;
-use herd_core::env::vec_env::{VecEnv, VecEnvSnapshot};
+use herd_core::env::VectorEnv;
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
 use herd_core::policy::{ActBatch, Behaviour, Exploration, random_actions};
 use herd_core::rollout::Rollout;
@@ -23,7 +22,8 @@ use crate::outbox::Outbox;
 /// deterministic mode, handed back by a resumed learner).
 #[derive(Debug, serde::Serialize, serde::Deserialize)]
 struct ActorSnapshot {
-    venv: VecEnvSnapshot<GymEnv>,
+    /// The environments' [`VectorEnv::snapshot`].
+    venv: serde_json::Value,
     rng: HerdRng,
     random_steps_left: u64,
     next_sequence: u64,
@@ -35,16 +35,15 @@ struct ActorSnapshot {
 /// Collects rollouts until told to stop or the session ends.
 pub(crate) fn stepping_loop(
     join: &pb::JoinResponse,
+    mut venv: Box<dyn VectorEnv>,
     (o, space): (usize, Space),
-    threads: u32,
     mut weights: watch::Receiver<Option<Arc<pb::Weights>>>,
     out: Outbox,
     stop: &AtomicBool,
 ) -> Result<()> {
     let (t, b) = (join.unroll_length as usize, join.num_envs as usize);
-    let mut venv = VecEnv::make(&join.env_id, b, join.seed, threads as usize)?;
-    if venv.obs_dim() != o || *venv.action_space() != space {
-        return Err(ActorError::Mismatch { what: "policy", env_id: join.env_id.clone() });
+    if venv.obs_dim() != o || *venv.action_space() != space || venv.num_envs() != b {
+        return Err(ActorError::Mismatch { what: "policy", env_id: venv.id().to_string() });
     }
     let mut rng = HerdRng::seed_from_u64(join.seed ^ 0x9e37_79b9_7f4a_7c15);
     let mut random_steps_left = join.random_steps;
@@ -144,13 +143,13 @@ pub(crate) fn stepping_loop(
                     r.behaviour_logits.extend(std::iter::repeat_n(0.0, b * n_logits));
                 }
             }
-            r.step(&mut venv, &act)?;
+            r.step(venv.as_mut(), &act)?;
         }
         r.obs.extend_from_slice(venv.obs());
         sequence += 1;
         r.actor_state = if join.synchronous {
             let snap = ActorSnapshot {
-                venv: venv.snapshot(),
+                venv: venv.snapshot()?,
                 rng: rng.clone(),
                 random_steps_left,
                 next_sequence: sequence,

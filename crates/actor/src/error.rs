@@ -1,5 +1,6 @@
 //! herd-actor's error type. A session that fails with one of these is retried (with backoff)
-//! unless it says the run cannot go on.
+//! unless [`ActorError::is_fatal`] says retrying cannot help: the environment cannot be built
+//! or failed (a Python exception), or the learner refused this actor's environment.
 
 use thiserror::Error;
 
@@ -17,6 +18,18 @@ pub enum ActorError {
         /// The status.
         status: tonic::Status,
     },
+    /// The environment could not be resolved or built (unknown id, missing package,
+    /// unsupported space): fatal, reported before the actor joins.
+    #[error("environment {id}: {source}")]
+    Env {
+        /// The id the actor was asked to step.
+        id: String,
+        /// Why it cannot.
+        source: herd_core::HerdError,
+    },
+    /// The learner refused this actor at `Join` (another environment or protocol): fatal.
+    #[error("the learner refused this actor: {}", .0.message())]
+    Refused(tonic::Status),
     /// The learner's `Join` answer lacks something the actor needs.
     #[error("join: {0}")]
     Join(&'static str),
@@ -55,6 +68,20 @@ pub enum ActorError {
     /// The runtime or a thread could not be started.
     #[error("starting the actor: {0}")]
     Start(std::io::Error),
+}
+
+impl ActorError {
+    /// Whether retrying the session cannot help: the environment is broken or refused, or
+    /// the stepping thread failed inside the environment (a Python exception, an invalid
+    /// action the policy chose). The actor then stops with this error.
+    pub fn is_fatal(&self) -> bool {
+        match self {
+            ActorError::Env { .. } | ActorError::Refused(_) => true,
+            ActorError::Stepping(inner) => inner.is_fatal() || matches!(**inner, ActorError::Core(_)),
+            ActorError::GaveUp { last, .. } => last.is_fatal(),
+            _ => false,
+        }
+    }
 }
 
 /// `Result` with [`ActorError`].

@@ -1,12 +1,13 @@
-//! One session with a learner: connect, `Join`, watch the weights, start the stepping thread,
-//! stream its rollouts out and read the acknowledgements, until the run finishes, the link
-//! fails or the learner goes away.
+//! One session with a learner: connect, `Describe` and resolve the environment, `Join` with
+//! its spaces, watch the weights, start the stepping thread, stream its rollouts out and read
+//! the acknowledgements, until the run finishes, the link fails or the learner goes away.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use herd_core::Space;
+use herd_core::env::{EnvDescription, EnvInfo, EnvRegistry, VecEnvOptions};
 use herd_wire::{ConnectOptions, PROTOCOL_VERSION, pb};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
@@ -37,16 +38,58 @@ async fn connect(opts: &ActorOptions) -> Result<herd_wire::Client> {
     Ok(herd_wire::connect(&c).await?)
 }
 
-pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
+/// The actor's environments: its registry, and the environment it resolved (kept across
+/// sessions, so a reconnect does not build a Python environment again).
+pub(crate) struct Envs {
+    registry: EnvRegistry,
+    resolved: Option<EnvInfo>,
+}
+
+impl Envs {
+    pub(crate) fn new(registry: EnvRegistry) -> Self {
+        Self { registry, resolved: None }
+    }
+
+    /// The entry of the environment to step: the actor's `--env` or else the learner's, with
+    /// the Gymnasium bridge added for `gym:` ids. Blocking (it may build a Python env).
+    fn resolve(&mut self, described: &EnvDescription, opts: &ActorOptions) -> Result<EnvInfo> {
+        let id = opts.env.clone().unwrap_or_else(|| described.info.id.clone());
+        if let Some(info) = self.resolved.as_ref().filter(|i| i.id == id) {
+            return Ok(info.clone());
+        }
+        let env_error = |source| ActorError::Env { id: id.clone(), source };
+        crate::bridge::add_provider(&mut self.registry, &id, &described.bridge, opts).map_err(env_error)?;
+        let info = self.registry.describe(&id).map_err(env_error)?;
+        tracing::info!(
+            env = %info.id,
+            observation_space = %info.observation_space,
+            action_space = %info.action_space,
+            "environment resolved"
+        );
+        self.resolved = Some(info.clone());
+        Ok(info)
+    }
+}
+
+pub(crate) async fn session(opts: &ActorOptions, envs: &mut Envs) -> Result<SessionEnd> {
     let mut client = connect(opts).await?;
-    let join = client
-        .join(pb::JoinRequest {
-            protocol_version: PROTOCOL_VERSION,
-            build: format!("herd-actor {}", env!("CARGO_PKG_VERSION")),
-            hostname: std::env::var("HOSTNAME").unwrap_or_else(|_| "unknown".into()),
-        })
+    let described = client
+        .describe(pb::DescribeRequest { protocol_version: PROTOCOL_VERSION })
         .await
-        .map_err(|status| ActorError::Call { call: "join", status })?
+        .map_err(|status| refused_or_call("describe", status))?
+        .into_inner();
+    let described = EnvDescription::try_from(
+        described.env.as_ref().ok_or(ActorError::Join("describe: no environment"))?,
+    )?;
+    let info = tokio::task::block_in_place(|| envs.resolve(&described, opts))?;
+    let join = client
+        .join(pb::JoinRequest::new(
+            format!("herd-actor {}", env!("CARGO_PKG_VERSION")),
+            std::env::var("HOSTNAME").unwrap_or_else(|_| "unknown".into()),
+            &info,
+        ))
+        .await
+        .map_err(|status| refused_or_call("join", status))?
         .into_inner();
     let arch = join.policy.as_ref().ok_or(ActorError::Join("no policy architecture"))?;
     let space = Space::try_from(arch.action_space.as_ref().ok_or(ActorError::Join("no action space"))?)?;
@@ -89,13 +132,24 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
     let in_flight = Arc::new(tokio::sync::Semaphore::new(MAX_IN_FLIGHT));
     let stepper = {
         let (stop, join, wrx, in_flight) = (stop.clone(), join.clone(), wrx.clone(), in_flight.clone());
+        let (registry, env_id) = (envs.registry.clone(), info.id.clone());
         let threads = opts.env_threads.unwrap_or(join.env_threads).max(1);
         let rt = tokio::runtime::Handle::current();
         std::thread::Builder::new()
             .name("herd-actor-step".into())
             .spawn(move || {
                 let outbox = Outbox { tx: rtx, in_flight, rt, stop: stop.clone() };
-                stepping_loop(&join, (obs_dim, space), threads, wrx, outbox, &stop)
+                let venv = registry
+                    .make_vec(
+                        &env_id,
+                        &VecEnvOptions {
+                            num_envs: join.num_envs as usize,
+                            seed: join.seed,
+                            threads: threads as usize,
+                        },
+                    )
+                    .map_err(|source| ActorError::Env { id: env_id.clone(), source })?;
+                stepping_loop(&join, venv, (obs_dim, space), wrx, outbox, &stop)
             })
             .map_err(ActorError::Start)?
     };
@@ -143,4 +197,14 @@ pub(crate) async fn session(opts: &ActorOptions) -> Result<SessionEnd> {
         Err(_) => return Err(ActorError::SteppingPanicked),
     }
     result
+}
+
+/// A refusal (FAILED_PRECONDITION: another environment or protocol) is fatal; any other
+/// failure of the call is retried.
+fn refused_or_call(call: &'static str, status: tonic::Status) -> ActorError {
+    if status.code() == tonic::Code::FailedPrecondition {
+        ActorError::Refused(status)
+    } else {
+        ActorError::Call { call, status }
+    }
 }

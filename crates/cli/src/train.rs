@@ -33,6 +33,14 @@ pub(crate) struct TrainArgs {
     /// No live progress display (plain log lines instead).
     #[arg(long)]
     pub quiet: bool,
+    /// Start the actors from this binary (a user's own actor with their environments
+    /// registered, which takes `--learner URL`) instead of `herd actor`.
+    #[arg(long, value_name = "PATH")]
+    pub actor_bin: Option<PathBuf>,
+    /// Python virtual environment for `gym:` environments, passed to the actors (default:
+    /// $VIRTUAL_ENV, which they inherit).
+    #[arg(long, value_name = "DIR")]
+    pub python_venv: Option<PathBuf>,
 }
 
 /// `herd train`: a learner and N actors as separate processes on loopback.
@@ -43,7 +51,8 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0);
-        PathBuf::from(format!("runs/{}-{}-{now}", cfg.env_id.to_lowercase(), cfg.algo.name()))
+        let env = cfg.env_id.to_lowercase().replace([':', '/'], "-");
+        PathBuf::from(format!("runs/{env}-{}-{now}", cfg.algo.name()))
     });
     let logs = run_dir.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
@@ -83,8 +92,18 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
     let url = format!("http://{addr}");
     for i in 0..cfg.actors.count {
         let log = std::fs::File::create(logs.join(format!("actor-{i}.log")))?;
-        let mut cmd = Command::new(&exe);
-        cmd.arg("actor").arg("--learner").arg(&url).stdout(Stdio::null()).stderr(log);
+        let mut cmd = match &args.actor_bin {
+            Some(bin) => Command::new(bin),
+            None => {
+                let mut c = Command::new(&exe);
+                c.arg("actor");
+                c
+            }
+        };
+        cmd.arg("--learner").arg(&url).stdout(Stdio::null()).stderr(log);
+        if let Some(venv) = &args.python_venv {
+            cmd.arg("--python-venv").arg(venv);
+        }
         children.spawn(&mut cmd, false, "an actor")?;
     }
 
@@ -109,6 +128,21 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
                 bail!("the learner exited with {status} (see {})", logs.join("learner.log").display());
             }
             break;
+        }
+        // Every actor stopped with an error (a broken or refused environment): nothing will
+        // train, so stop and say why rather than wait for rollouts that cannot come.
+        let actors = cfg.actors.count as usize;
+        let mut failed = 0;
+        for i in 1..=actors {
+            if children.get(i).try_wait()?.is_some_and(|s| !s.success()) {
+                failed += 1;
+            }
+        }
+        if actors > 0 && failed == actors {
+            let log = logs.join("actor-0.log");
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let last = text.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("").trim();
+            bail!("every actor stopped with an error; the first's last words ({}):\n{last}", log.display());
         }
         if client.is_none() {
             client = rt

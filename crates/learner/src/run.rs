@@ -100,7 +100,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
 
     let (queue_tx, queue_rx) = mpsc::channel::<Rollout>(cfg.learner.queue_capacity as usize);
     let template = JoinTemplate {
-        env_id: cfg.env_id.clone(),
+        env: cfg.env_description(),
         num_envs: cfg.actors.num_envs,
         unroll_length: cfg.actors.unroll_length,
         seed: cfg.seed,

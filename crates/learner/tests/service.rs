@@ -34,7 +34,10 @@ async fn serve() -> Served {
     let (publisher, weights) = Publisher::new(pb::Weights::new(5, vec![1, 2, 3]));
     let (tx, queue) = mpsc::channel(8);
     let template = JoinTemplate {
-        env_id: "CartPole-v1".into(),
+        env: herd_core::env::EnvDescription {
+            info: herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap(),
+            bridge: Default::default(),
+        },
         num_envs: B as u32,
         unroll_length: T as u32,
         seed: 1,
@@ -104,16 +107,16 @@ async fn stream(
 #[tokio::test]
 async fn join_answers_the_run_and_counts_the_actor() {
     let mut s = serve().await;
-    let req = pb::JoinRequest { protocol_version: PROTOCOL_VERSION, build: "t".into(), hostname: "h".into() };
+    let env = herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap();
+    let req = pb::JoinRequest::new("t".into(), "h".into(), &env);
     let j = s.client.join(req.clone()).await.unwrap().into_inner();
     assert_eq!(
         (j.run_id.as_str(), j.actor_id, j.num_envs, j.unroll_length),
         ("run-1", 0, B as u32, T as u32)
     );
     assert_eq!(j.weights_version, 5);
-    assert_eq!(s.client.join(req).await.unwrap().into_inner().actor_id, 1);
-    let bad =
-        pb::JoinRequest { protocol_version: PROTOCOL_VERSION + 1, build: "t".into(), hostname: "h".into() };
+    assert_eq!(s.client.join(req.clone()).await.unwrap().into_inner().actor_id, 1);
+    let bad = pb::JoinRequest { protocol_version: PROTOCOL_VERSION + 1, ..req.clone() };
     assert_eq!(s.client.join(bad).await.unwrap_err().code(), tonic::Code::FailedPrecondition);
 }
 

@@ -1,8 +1,10 @@
 //! Every conversion between the wire's messages (`pb`) and herd-core's domain types: spaces,
+//! the run's environment description,
 //! policy architectures of every kind, exploration noise, weights and the rollout an actor
 //! sends. Validation of incoming rollouts lives in [`crate::validate`].
 
 use herd_core::Space;
+use herd_core::env::{BridgeOptions, EnvDescription, EnvInfo, Vectorization};
 use herd_core::noise::ActionNoise;
 use herd_core::policy::{Activation, PolicyArchitecture, PolicySpec, QNetSpec, SquashedGaussianSpec};
 use herd_core::rollout::{Rollout, RolloutActions};
@@ -20,6 +22,20 @@ impl pb::Weights {
     /// Whether the checksum matches the bytes.
     pub fn checksum_ok(&self) -> bool {
         crc32c::crc32c(&self.safetensors) == self.crc32c
+    }
+}
+
+impl pb::JoinRequest {
+    /// A `Join` at this build's protocol version from an actor stepping `env`.
+    pub fn new(build: String, hostname: String, env: &EnvInfo) -> Self {
+        Self {
+            protocol_version: crate::PROTOCOL_VERSION,
+            build,
+            hostname,
+            env_id: env.id.clone(),
+            observation_space: Some((&env.observation_space).into()),
+            action_space: Some((&env.action_space).into()),
+        }
     }
 }
 
@@ -58,6 +74,53 @@ impl TryFrom<&pb::Space> for Space {
             }
             None => Err(WireError::field("space", "missing")),
         }
+    }
+}
+
+impl From<&EnvDescription> for pb::EnvDescription {
+    fn from(d: &EnvDescription) -> Self {
+        pb::EnvDescription {
+            id: d.info.id.clone(),
+            observation_space: Some((&d.info.observation_space).into()),
+            action_space: Some((&d.info.action_space).into()),
+            max_episode_steps: d.info.max_episode_steps.unwrap_or(0),
+            solve_threshold: d.info.solve_threshold,
+            imports: d.bridge.imports.clone(),
+            kwargs_json: d.bridge.kwargs_json.clone().unwrap_or_default(),
+            vectorization: match d.bridge.vectorization {
+                Vectorization::Sync => pb::Vectorization::Sync,
+                Vectorization::Async => pb::Vectorization::Async,
+            } as i32,
+        }
+    }
+}
+
+impl TryFrom<&pb::EnvDescription> for EnvDescription {
+    type Error = WireError;
+    fn try_from(d: &pb::EnvDescription) -> Result<Self> {
+        let space = |s: &Option<pb::Space>, field: &str| {
+            Space::try_from(s.as_ref().ok_or_else(|| WireError::field(field, "missing"))?)
+        };
+        if d.id.is_empty() {
+            return Err(WireError::field("env.id", "empty"));
+        }
+        Ok(EnvDescription {
+            info: EnvInfo {
+                id: d.id.clone(),
+                observation_space: space(&d.observation_space, "env.observation_space")?,
+                action_space: space(&d.action_space, "env.action_space")?,
+                max_episode_steps: (d.max_episode_steps > 0).then_some(d.max_episode_steps),
+                solve_threshold: d.solve_threshold,
+            },
+            bridge: BridgeOptions {
+                imports: d.imports.clone(),
+                kwargs_json: (!d.kwargs_json.is_empty()).then(|| d.kwargs_json.clone()),
+                vectorization: match d.vectorization() {
+                    pb::Vectorization::Async => Vectorization::Async,
+                    pb::Vectorization::Sync | pb::Vectorization::Unspecified => Vectorization::Sync,
+                },
+            },
+        })
     }
 }
 

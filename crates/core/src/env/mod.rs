@@ -12,6 +12,7 @@
 mod acrobot;
 mod builtin;
 mod cartpole;
+mod description;
 pub(crate) mod fork_join;
 mod mountain_car;
 mod mountain_car_continuous;
@@ -24,6 +25,7 @@ mod vector;
 pub use acrobot::Acrobot;
 pub use builtin::{BUILTINS, ClassicEnv, EnvSpec, GymEnv, make, spec};
 pub use cartpole::CartPole;
+pub use description::{BridgeOptions, EnvDescription, Vectorization};
 pub use mountain_car::MountainCar;
 pub use mountain_car_continuous::MountainCarContinuous;
 pub use pendulum::Pendulum;

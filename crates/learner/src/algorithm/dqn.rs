@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{D, Device, Tensor};
 use herd_core::HerdRng;
+use herd_core::Space;
 use herd_core::advantage::nstep::NStepParams;
 use herd_core::loss::{DqnTargetInput, DqnTargetParams, Huber, double_dqn_targets};
 use herd_core::optim::{Optimizer, OptimizerKind};
@@ -24,7 +25,6 @@ use herd_core::policy::PolicyArchitecture;
 use herd_core::policy::{Activation, QNetSpec, QNetwork, with_f32_slice};
 use herd_core::replay::{ActionLayout, Prioritization, ReplayBuffer, SampleBatch, beta_at};
 use herd_core::rollout::Rollout;
-use herd_core::{Env, Space};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
@@ -75,15 +75,15 @@ impl DqnLearner {
     pub fn build(cfg: &TrainConfig) -> Result<Self> {
         let d = cfg.dqn();
         let r = cfg.replay();
-        let env = herd_core::make(&cfg.env_id, 0)?;
-        let Space::Discrete { n } = env.action_space() else {
+        let env = cfg.env_info();
+        let Space::Discrete { n } = env.action_space else {
             return Err(LearnerError::Config(format!(
                 "dqn needs discrete actions; {} has a box",
                 cfg.env_id
             )));
         };
         let spec = QNetSpec {
-            obs_dim: env.obs_dim(),
+            obs_dim: env.observation_space.observation_dim(),
             n_actions: n,
             hidden: d.hidden.clone(),
             activation: Activation::Relu,
@@ -98,7 +98,7 @@ impl DqnLearner {
         )?;
         let replay = ReplayBuffer::new(herd_core::replay::ReplayConfig {
             capacity: r.capacity as usize,
-            obs_dim: env.obs_dim(),
+            obs_dim: env.observation_space.observation_dim(),
             actions: ActionLayout::Discrete { n },
             prioritization: if r.prioritized {
                 Prioritization::Prioritized { alpha: r.alpha, eps: r.priority_eps }

@@ -14,9 +14,8 @@ use crate::error::Result;
 
 /// The actor-critic architecture a config asks for on its environment.
 pub fn policy_spec(cfg: &TrainConfig) -> Result<PolicySpec> {
-    let env = herd_core::make(&cfg.env_id, 0)?;
-    use herd_core::Env;
-    let mut spec = PolicySpec::new(env.obs_dim(), env.action_space());
+    let env = cfg.env_info();
+    let mut spec = PolicySpec::new(env.observation_space.observation_dim(), env.action_space);
     spec.hidden = cfg.policy.hidden.clone();
     spec.activation = match cfg.policy.activation {
         ActivationName::Tanh => herd_core::policy::Activation::Tanh,

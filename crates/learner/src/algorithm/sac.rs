@@ -18,7 +18,6 @@
 use std::collections::BTreeMap;
 
 use candle_core::{Device, Tensor};
-use herd_core::Env;
 use herd_core::HerdRng;
 use herd_core::advantage::nstep::NStepParams;
 use herd_core::loss::{
@@ -99,15 +98,15 @@ impl SacLearner {
     pub fn build(cfg: &TrainConfig) -> Result<Self> {
         let c = cfg.sac();
         let r = cfg.replay();
-        let env = herd_core::make(&cfg.env_id, 0)?;
-        let space = env.action_space();
+        let env = cfg.env_info();
+        let space = env.action_space;
         if !space.is_continuous() {
             return Err(LearnerError::Config(format!(
                 "sac needs a box action space; {} is discrete",
                 cfg.env_id
             )));
         }
-        let o = env.obs_dim();
+        let o = env.observation_space.observation_dim();
         let a = space.flat_dim();
         let mut spec = SquashedGaussianSpec::for_space(o, &space)?;
         spec.hidden = c.hidden.clone();

@@ -15,13 +15,14 @@ mod sections;
 
 use std::path::Path;
 
+use herd_core::env::{EnvDescription, EnvInfo};
 use serde::{Deserialize, Serialize};
 
 use crate::error::LearnerError;
 use check::Check;
 pub use sections::{
-    ActivationName, ActorsConfig, DqnConfig, ImpalaConfig, LearnerConfig, OptimizerName, PolicyConfig,
-    PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName, ServerConfig,
+    ActivationName, ActorsConfig, DqnConfig, EnvConfig, ImpalaConfig, LearnerConfig, OptimizerName,
+    PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName, ServerConfig,
 };
 
 /// Which learning algorithm the learner runs.
@@ -58,12 +59,16 @@ impl Algo {
 pub struct TrainConfig {
     /// The learning algorithm.
     pub algo: Algo,
-    /// Gymnasium id of the environment (see `herd_core::env::REGISTRY`).
+    /// Id of the environment: a built-in (`herd env list`), a user's own registered in their
+    /// actor, or `gym:<Gymnasium id>` for the Gymnasium bridge.
     pub env_id: String,
     /// Seed of the whole run: policy init, actors' environments and sampling.
     pub seed: u64,
     /// Training stops after this many environment steps (transitions trained on).
     pub total_env_steps: u64,
+    /// The environment's spaces, time limit and solve threshold (filled in for built-in ids).
+    #[serde(default)]
+    pub env: EnvConfig,
     /// Actor processes and what each one runs.
     #[serde(default)]
     pub actors: ActorsConfig,
@@ -121,6 +126,7 @@ impl TrainConfig {
     /// Gives the chosen algorithm's sections their defaults when the file has none, so that the
     /// resolved config shows every value in use.
     fn fill_defaults(&mut self) {
+        self.env.fill_from_builtin(&self.env_id);
         match self.algo {
             Algo::Impala => {
                 self.impala.get_or_insert_with(Default::default);
@@ -174,15 +180,8 @@ impl TrainConfig {
     /// [`LearnerError::Config`].
     pub fn validate(&self) -> Result<(), LearnerError> {
         let mut c = Check::new();
-        c.require(
-            herd_core::env::spec(&self.env_id).is_ok(),
-            "env_id",
-            format_args!("{:?}", self.env_id),
-            format_args!(
-                "one of {}",
-                herd_core::env::REGISTRY.iter().map(|s| s.id).collect::<Vec<_>>().join(", ")
-            ),
-        );
+        c.require(!self.env_id.is_empty(), "env_id", "\"\"", "an environment id");
+        c.section("env", |c| self.env.check(c, &self.env_id));
         c.at_least("total_env_steps", self.total_env_steps, 1);
         c.section("actors", |c| self.actors.check(c));
         c.section("policy", |c| self.policy.check(c));
@@ -233,9 +232,9 @@ impl TrainConfig {
                 format_args!("absent with algo = {algo:?}"),
             );
         }
-        // An unknown env_id is reported above; there is no action space to check then.
-        if let Ok(env) = herd_core::env::make(&self.env_id, 0) {
-            let continuous = herd_core::Env::action_space(&env).is_continuous();
+        // Missing spaces are reported by [env]; there is no action space to check then.
+        if let Some(space) = &self.env.action_space {
+            let continuous = space.is_continuous();
             c.require(
                 self.algo != Algo::Dqn || !continuous,
                 "algo",
@@ -253,7 +252,17 @@ impl TrainConfig {
 
     /// The mean return at which the run counts as solved.
     pub fn solve_threshold(&self) -> f64 {
-        herd_core::env::spec(&self.env_id).map(|s| s.solve_threshold).unwrap_or(f64::INFINITY)
+        self.env.solve_threshold.unwrap_or(f64::INFINITY)
+    }
+
+    /// The environment as `Describe` sends it to the actors.
+    pub fn env_description(&self) -> EnvDescription {
+        self.env.description(&self.env_id)
+    }
+
+    /// The environment's id, spaces, time limit and threshold.
+    pub fn env_info(&self) -> EnvInfo {
+        self.env_description().info
     }
 }
 

@@ -1,9 +1,13 @@
-//! `Join`: an actor's first call. It checks the protocol version, issues the actor id and
-//! answers with everything a stateless actor needs (environment, shapes, seed, policy
+//! `Describe` and `Join`: an actor's first calls. `Describe` tells it the run's environment
+//! (so it can build it, and fail before joining if it cannot); `Join` checks the protocol
+//! version and that the actor's environment is the run's (id and both spaces), issues the
+//! actor id and answers with everything a stateless actor needs (shapes, seed, policy
 //! architecture, the algorithm's [`ActorHints`], the deterministic resume state).
 
 use std::sync::atomic::Ordering;
 
+use herd_core::Space;
+use herd_core::env::EnvDescription;
 use herd_core::policy::PolicyArchitecture;
 use herd_wire::{PROTOCOL_VERSION, pb};
 use tonic::Status;
@@ -18,8 +22,8 @@ pub const VERSION_WAIT_MS: u32 = 1000;
 /// What `Join` answers besides the run id and actor id.
 #[derive(Debug, Clone)]
 pub struct JoinTemplate {
-    /// The environment id.
-    pub env_id: String,
+    /// The environment (id, spaces, how the bridge builds it).
+    pub env: EnvDescription,
     /// B, environments per actor.
     pub num_envs: u32,
     /// T, steps per rollout.
@@ -40,6 +44,60 @@ pub struct JoinTemplate {
     pub hints: ActorHints,
 }
 
+fn check_protocol(version: u32) -> Result<(), Status> {
+    if version != PROTOCOL_VERSION {
+        return Err(Status::failed_precondition(format!(
+            "protocol version mismatch: actor speaks {version}, learner speaks {PROTOCOL_VERSION}"
+        )));
+    }
+    Ok(())
+}
+
+/// Answers a `Describe`: the run's environment.
+pub fn describe(
+    template: &JoinTemplate,
+    run_id: &str,
+    req: &pb::DescribeRequest,
+) -> Result<pb::DescribeResponse, Status> {
+    check_protocol(req.protocol_version)?;
+    Ok(pb::DescribeResponse {
+        protocol_version: PROTOCOL_VERSION,
+        run_id: run_id.to_string(),
+        env: Some((&template.env).into()),
+    })
+}
+
+/// Refuses an actor whose environment is not the run's: another id, or other spaces.
+fn check_env(env: &EnvDescription, req: &pb::JoinRequest) -> Result<(), Status> {
+    let want = &env.info;
+    if req.env_id != want.id {
+        return Err(Status::failed_precondition(format!(
+            "environment mismatch: the actor steps {:?}, this run trains {:?}",
+            req.env_id, want.id
+        )));
+    }
+    for (role, given, expected) in [
+        ("observation", &req.observation_space, &want.observation_space),
+        ("action", &req.action_space, &want.action_space),
+    ] {
+        let given = given
+            .as_ref()
+            .ok_or_else(|| {
+                Status::invalid_argument(format!("join: no {role} space (the actor must report it)"))
+            })
+            .and_then(|s| {
+                Space::try_from(s).map_err(|e| Status::invalid_argument(format!("join: {role} space: {e}")))
+            })?;
+        if given != *expected {
+            return Err(Status::failed_precondition(format!(
+                "{role} space mismatch on {}: the actor's environment has {given}, this run's is {expected}",
+                want.id
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Answers a `Join`: a new actor id, and the run as `template` describes it.
 pub fn join(
     shared: &Shared,
@@ -47,11 +105,11 @@ pub fn join(
     run_id: &str,
     req: pb::JoinRequest,
 ) -> Result<pb::JoinResponse, Status> {
-    if req.protocol_version != PROTOCOL_VERSION {
-        return Err(Status::failed_precondition(format!(
-            "protocol version mismatch: actor speaks {}, learner speaks {PROTOCOL_VERSION}",
-            req.protocol_version
-        )));
+    check_protocol(req.protocol_version)?;
+    if let Err(status) = check_env(&template.env, &req) {
+        shared.server_counts().reject("join_env_mismatch");
+        tracing::warn!(build = %req.build, host = %req.hostname, "join refused: {}", status.message());
+        return Err(status);
     }
     let actor_id = {
         let mut counts = shared.server_counts();
@@ -76,7 +134,7 @@ pub fn join(
         protocol_version: PROTOCOL_VERSION,
         run_id: run_id.to_string(),
         actor_id,
-        env_id: t.env_id.clone(),
+        env_id: t.env.info.id.clone(),
         num_envs: t.num_envs,
         unroll_length: t.unroll_length,
         // Every actor gets its own stream of environment seeds.
@@ -107,7 +165,10 @@ mod tests {
 
     fn template(hints: ActorHints) -> JoinTemplate {
         JoinTemplate {
-            env_id: "CartPole-v1".into(),
+            env: EnvDescription {
+                info: herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap(),
+                bridge: Default::default(),
+            },
             num_envs: 4,
             unroll_length: 8,
             seed: 7,
@@ -121,7 +182,39 @@ mod tests {
     }
 
     fn request(version: u32) -> pb::JoinRequest {
-        pb::JoinRequest { protocol_version: version, build: "test".into(), hostname: "h".into() }
+        let info = herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap();
+        pb::JoinRequest {
+            protocol_version: version,
+            build: "test".into(),
+            hostname: "h".into(),
+            env_id: info.id,
+            observation_space: Some((&info.observation_space).into()),
+            action_space: Some((&info.action_space).into()),
+        }
+    }
+
+    #[test]
+    fn join_refuses_another_environment_naming_both() {
+        let shared = Shared::default();
+        let t = template(ActorHints::default());
+        let wrong_id = pb::JoinRequest { env_id: "Acrobot-v1".into(), ..request(PROTOCOL_VERSION) };
+        let e = join(&shared, &t, "run", wrong_id).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("Acrobot-v1") && e.message().contains("CartPole-v1"), "{e}");
+        let wrong_space = pb::JoinRequest {
+            action_space: Some((&Space::Discrete { n: 3 }).into()),
+            ..request(PROTOCOL_VERSION)
+        };
+        let e = join(&shared, &t, "run", wrong_space).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("Discrete(3)") && e.message().contains("Discrete(2)"), "{e}");
+        let no_space = pb::JoinRequest { observation_space: None, ..request(PROTOCOL_VERSION) };
+        assert_eq!(join(&shared, &t, "run", no_space).unwrap_err().code(), tonic::Code::InvalidArgument);
+        assert_eq!(shared.server_counts().next_actor_id, 0, "no id is spent on a refused actor");
+        assert_eq!(shared.server_counts().rejected.get("join_env_mismatch"), Some(&3));
+        let d = describe(&t, "run", &pb::DescribeRequest { protocol_version: PROTOCOL_VERSION }).unwrap();
+        let back = EnvDescription::try_from(d.env.as_ref().unwrap()).unwrap();
+        assert_eq!(back, t.env);
     }
 
     #[test]

@@ -33,6 +33,13 @@ pub struct LearnerService {
 
 #[tonic::async_trait]
 impl pb::learner_server::Learner for LearnerService {
+    async fn describe(
+        &self,
+        request: Request<pb::DescribeRequest>,
+    ) -> Result<Response<pb::DescribeResponse>, Status> {
+        join::describe(&self.template, &self.shape.run_id, request.get_ref()).map(Response::new)
+    }
+
     async fn join(&self, request: Request<pb::JoinRequest>) -> Result<Response<pb::JoinResponse>, Status> {
         join::join(&self.shared, &self.template, &self.shape.run_id, request.into_inner()).map(Response::new)
     }
@@ -48,10 +55,17 @@ impl pb::learner_server::Learner for LearnerService {
         let svc = self.clone();
         tokio::spawn(async move {
             svc.shared.connected.fetch_add(1, Ordering::AcqRel);
+            // The actor of the stream (from its first rollout), for the departure's log line.
+            let mut actor_of_stream: Option<u64> = None;
             loop {
                 let msg = match inbound.message().await {
                     Ok(Some(m)) => m,
-                    Ok(None) => break,
+                    Ok(None) => {
+                        if let Some(actor) = actor_of_stream {
+                            tracing::info!(actor, "actor left (its rollout stream closed)");
+                        }
+                        break;
+                    }
                     Err(status) => {
                         let reason = if status.code() == tonic::Code::OutOfRange {
                             "oversized"
@@ -59,7 +73,7 @@ impl pb::learner_server::Learner for LearnerService {
                             "stream_error"
                         };
                         svc.shared.server_counts().reject(reason);
-                        tracing::warn!(%status, reason, "rollout stream failed");
+                        tracing::warn!(actor = ?actor_of_stream, %status, reason, "actor left: its rollout stream failed");
                         let _ = tx.send(Err(status)).await;
                         break;
                     }
@@ -68,6 +82,7 @@ impl pb::learner_server::Learner for LearnerService {
                 let finished = svc.shared.budget_reached.load(Ordering::Acquire);
                 let stopping = svc.shared.finished.load(Ordering::Acquire);
                 let (sequence, actor) = (msg.sequence, msg.actor_id);
+                actor_of_stream.get_or_insert(actor);
                 let rollout = match svc.shape.validate(msg) {
                     Ok(r) => r,
                     Err(rej) => {

@@ -1,11 +1,13 @@
 //! The sections of the training configuration, one struct per concern, each with the `check`
 //! of its own keys next to it: `algorithms` holds the hyperparameters of IMPALA, PPO, DQN and
-//! SAC; `run` the actors, the policy network, the replay buffer, the learner and the server.
+//! SAC; `env` the environment's spaces and how the Gymnasium bridge builds it; `run` the actors, the policy network, the replay buffer, the learner and the server.
 
 mod algorithms;
+mod env;
 mod run;
 
 pub use algorithms::{DqnConfig, ImpalaConfig, OptimizerName, PpoConfig, PpoMode, SacConfig, ScheduleName};
+pub use env::EnvConfig;
 pub use run::{ActivationName, ActorsConfig, LearnerConfig, PolicyConfig, ReplayConfig, ServerConfig};
 
 #[cfg(test)]
