@@ -17,8 +17,11 @@
 //! hands them to the `outbox` (at most two unacknowledged).
 
 mod collector;
+pub mod env_check;
 mod error;
 mod outbox;
+#[cfg(feature = "python")]
+pub mod python;
 mod session;
 
 use std::path::PathBuf;

@@ -47,6 +47,40 @@ pub enum Actions<'a> {
     Continuous(&'a [f32]),
 }
 
+impl Actions<'_> {
+    /// Checks a batch for `n` environments of `env` acting in `space`: the right kind and
+    /// length, discrete actions in `0..n`, continuous components finite. Every
+    /// [`crate::VectorEnv`] checks its actions with this before any environment moves.
+    pub fn validate(self, env: &'static str, n: usize, space: &Space) -> Result<()> {
+        match (self, space) {
+            (Actions::Discrete(a), Space::Discrete { n: k }) => {
+                if a.len() != n {
+                    return Err(HerdError::ActionLength { env, expected: n, got: a.len() });
+                }
+                if let Some(&bad) = a.iter().find(|&&x| !(0..*k as i64).contains(&x)) {
+                    return Err(HerdError::ActionOutOfRange { env, action: bad, n: *k });
+                }
+            }
+            (Actions::Continuous(a), Space::Box { .. }) => {
+                let expected = n * space.flat_dim();
+                if a.len() != expected {
+                    return Err(HerdError::ActionLength { env, expected, got: a.len() });
+                }
+                if let Some(index) = a.iter().position(|x| !x.is_finite()) {
+                    return Err(HerdError::NonFiniteAction { env, index, value: a[index] });
+                }
+            }
+            (Actions::Discrete(_), Space::Box { .. }) => {
+                return Err(HerdError::ActionKind { env, expected: "continuous", got: "discrete" });
+            }
+            (Actions::Continuous(_), Space::Discrete { .. }) => {
+                return Err(HerdError::ActionKind { env, expected: "discrete", got: "continuous" });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// An episode that ended during the last step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EpisodeRecord {
@@ -290,34 +324,7 @@ impl<E: Env> VecEnv<E> {
     }
 
     fn validate(&self, actions: Actions<'_>) -> Result<()> {
-        let n = self.slots.len();
-        let env = self.slots[0].env.id();
-        match (actions, &self.action_space) {
-            (Actions::Discrete(a), Space::Discrete { n: k }) => {
-                if a.len() != n {
-                    return Err(HerdError::ActionLength { env, expected: n, got: a.len() });
-                }
-                if let Some(&bad) = a.iter().find(|&&x| !(0..*k as i64).contains(&x)) {
-                    return Err(HerdError::ActionOutOfRange { env, action: bad, n: *k });
-                }
-            }
-            (Actions::Continuous(a), Space::Box { .. }) => {
-                let expected = n * self.action_space.flat_dim();
-                if a.len() != expected {
-                    return Err(HerdError::ActionLength { env, expected, got: a.len() });
-                }
-                if let Some(index) = a.iter().position(|x| !x.is_finite()) {
-                    return Err(HerdError::NonFiniteAction { env, index, value: a[index] });
-                }
-            }
-            (Actions::Discrete(_), Space::Box { .. }) => {
-                return Err(HerdError::ActionKind { env, expected: "continuous", got: "discrete" });
-            }
-            (Actions::Continuous(_), Space::Discrete { .. }) => {
-                return Err(HerdError::ActionKind { env, expected: "discrete", got: "continuous" });
-            }
-        }
-        Ok(())
+        actions.validate(self.slots[0].env.id(), self.slots.len(), &self.action_space)
     }
 
     /// Number of environments.

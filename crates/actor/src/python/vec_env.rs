@@ -1,0 +1,347 @@
+//! [`PyVecEnv`]: a Gymnasium vector environment (same-step autoreset) behind herd's
+//! [`VectorEnv`] contract.
+//!
+//! One step is one call into Python (`Bridge.step` in `bridge.py`): the actions are written
+//! into a numpy array allocated once, and the observations come back as one float32 (or, for a
+//! `Discrete` observation space, int64) array that is copied once into the struct-of-arrays
+//! buffer. Episode returns are summed here in float64, as `RecordEpisodeStatistics` sums them.
+
+use herd_core::{Actions, EpisodeRecord, HerdError, Result, Space, VectorEnv};
+use numpy::{PyArray1, PyArray2, PyArrayDyn, PyArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyTuple;
+
+use super::GymOptions;
+use super::Vectorization;
+use super::interpreter::{env_failed, interpreter};
+use super::spaces::GymSpace;
+
+/// The preallocated numpy array the actions are written into.
+#[derive(Debug)]
+enum ActionBuffer {
+    /// `[N]` int64; Gymnasium's `Discrete.start` is added to herd's `0..n`.
+    Discrete { array: Py<PyArray1<i64>>, start: i64 },
+    /// `[N × act_dim]` float32.
+    Continuous(Py<PyArray2<f32>>),
+}
+
+/// N Gymnasium environments of one id, stepped through `gymnasium.vector.SyncVectorEnv` or
+/// `AsyncVectorEnv` with same-step autoreset (see the module documentation).
+#[derive(Debug)]
+pub struct PyVecEnv {
+    id: String,
+    /// `id`, leaked once for the action errors that take a `&'static str`.
+    static_id: &'static str,
+    bridge: Py<PyAny>,
+    /// `bridge.step`, looked up once.
+    step_fn: Py<PyAny>,
+    actions: ActionBuffer,
+    /// `Some(start)` for a `Discrete` observation space (observations are one-hot of
+    /// `obs - start`).
+    discrete_obs: Option<i64>,
+    observation_space: Space,
+    action_space: Space,
+    n: usize,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    final_obs: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    completed: Vec<EpisodeRecord>,
+    ep_return: Vec<f64>,
+    ep_len: Vec<u32>,
+}
+
+impl PyVecEnv {
+    /// `n` environments of the Gymnasium spec `spec` (no `gym:` prefix; see
+    /// [`super::GymProvider`] for the forms), reported under `id`, environment `i` reset with
+    /// seed `seed + i`.
+    pub fn new(id: &str, spec: &str, n: usize, seed: u64, opts: &GymOptions) -> Result<Self> {
+        Self::build(id, spec, n, seed, opts, None)
+    }
+
+    /// [`PyVecEnv::new`], where `reset_states[i]` (if given) lists the `env.unwrapped.state` of
+    /// each reset of environment `i` in turn, replayed over Gymnasium's own.
+    pub(crate) fn build(
+        id: &str,
+        spec: &str,
+        n: usize,
+        seed: u64,
+        opts: &GymOptions,
+        reset_states: Option<Vec<Vec<Vec<f64>>>>,
+    ) -> Result<Self> {
+        if n == 0 {
+            return Err(HerdError::InvalidParameter {
+                op: "PyVecEnv::new",
+                name: "n",
+                value: "0".into(),
+                allowed: "at least one environment",
+            });
+        }
+        let interp = interpreter(id, opts.venv.as_deref())?;
+        Python::attach(|py| {
+            let helper = interp.helper.bind(py);
+            let asynchronous = opts.vectorization == Vectorization::Async;
+            let bridge = helper
+                .getattr("Bridge")
+                .and_then(|b| b.call1((spec, opts.kwargs_json.as_deref(), opts.imports.clone(), n, asynchronous, reset_states)))
+                .map_err(|e| env_failed(py, id, &format!("making {n} environments of {spec:?}"), &e))?;
+            let spaces = bridge.getattr("spaces").map_err(|e| env_failed(py, id, "reading the spaces", &e))?;
+            let read = |i: usize| {
+                spaces.get_item(i).and_then(|s| GymSpace::from_info(&s)).map_err(|e| env_failed(py, id, "reading the spaces", &e))
+            };
+            let (gym_obs, gym_act) = (read(0)?, read(1)?);
+            let (observation_space, action_space) = match (gym_obs.observation(id), gym_act.action(id)) {
+                (Ok(o), Ok(a)) => (o, a),
+                (Err(e), _) | (_, Err(e)) => {
+                    // Close the environments (AsyncVectorEnv's workers) before refusing them.
+                    let _ = bridge.call_method0("close");
+                    return Err(e);
+                }
+            };
+            let discrete_obs = matches!(gym_obs, GymSpace::Discrete { .. }).then(|| gym_obs.discrete_start());
+            let actions = match &action_space {
+                Space::Discrete { .. } => ActionBuffer::Discrete {
+                    array: PyArray1::<i64>::zeros(py, n, false).unbind(),
+                    start: gym_act.discrete_start(),
+                },
+                Space::Box { .. } => {
+                    ActionBuffer::Continuous(PyArray2::<f32>::zeros(py, [n, action_space.flat_dim()], false).unbind())
+                }
+            };
+            let step_fn = bridge.getattr("step").map_err(|e| env_failed(py, id, "Bridge.step", &e))?;
+            let obs_dim = observation_space.observation_dim();
+            let mut env = Self {
+                id: id.to_string(),
+                static_id: Box::leak(id.to_string().into_boxed_str()),
+                bridge: bridge.clone().unbind(),
+                step_fn: step_fn.unbind(),
+                actions,
+                discrete_obs,
+                observation_space,
+                action_space,
+                n,
+                obs_dim,
+                obs: vec![0.0; n * obs_dim],
+                final_obs: vec![0.0; n * obs_dim],
+                rewards: vec![0.0; n],
+                terminated: vec![false; n],
+                truncated: vec![false; n],
+                completed: Vec::with_capacity(n),
+                ep_return: vec![0.0; n],
+                ep_len: vec![0; n],
+            };
+            let first = bridge
+                .call_method1("reset", (seed,))
+                .map_err(|e| env_failed(py, id, &format!("reset(seed=[{seed} + i])"), &e))?;
+            env.read_obs(&first, Target::Obs)?;
+            Ok(env)
+        })
+    }
+
+    /// Copies observations (`[rows × …]`) into `target`, rows `rows` (all when `None`).
+    fn read_obs(&mut self, array: &Bound<'_, PyAny>, target: Target<'_>) -> Result<()> {
+        let d = self.obs_dim;
+        let (buf, rows): (&mut [f32], Option<&[usize]>) = match target {
+            Target::Obs => (&mut self.obs, None),
+            Target::Final(rows) => (&mut self.final_obs, Some(rows)),
+        };
+        let count = rows.map_or(self.n, <[usize]>::len);
+        let bad = |what: String| HerdError::EnvFailed { env: self.id.clone(), message: what };
+        match self.discrete_obs {
+            Some(start) => {
+                let a = array.cast::<PyArray1<i64>>().map_err(|e| bad(format!("observations: {e}")))?;
+                let a = a.try_readonly().map_err(|e| bad(format!("observations: {e}")))?;
+                let values = a.as_slice().map_err(|e| bad(format!("observations: {e}")))?;
+                if values.len() != count {
+                    return Err(bad(format!("{} observations for {count} environments", values.len())));
+                }
+                for (k, &v) in values.iter().enumerate() {
+                    let i = rows.map_or(k, |r| r[k]);
+                    let row = &mut buf[i * d..][..d];
+                    let hot = v - start;
+                    if !(0..d as i64).contains(&hot) {
+                        return Err(bad(format!("observation {v} outside Discrete({d}, start={start})")));
+                    }
+                    row.fill(0.0);
+                    row[hot as usize] = 1.0;
+                }
+            }
+            None => {
+                let a = array.cast::<PyArrayDyn<f32>>().map_err(|e| bad(format!("observations: {e}")))?;
+                let a = a.try_readonly().map_err(|e| bad(format!("observations: {e}")))?;
+                let values = a.as_slice().map_err(|e| bad(format!("observations: {e}")))?;
+                if values.len() != count * d {
+                    return Err(bad(format!(
+                        "{} observation components for {count} environments of {d}",
+                        values.len()
+                    )));
+                }
+                match rows {
+                    None => buf.copy_from_slice(values),
+                    Some(rows) => {
+                        for (&i, src) in rows.iter().zip(values.chunks_exact(d)) {
+                            buf[i * d..][..d].copy_from_slice(src);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads `Bridge.step`'s tuple into the buffers and the episode statistics.
+    fn read_step(&mut self, out: &Bound<'_, PyAny>) -> PyResult<Result<()>> {
+        let t = out.cast::<PyTuple>()?;
+        if let Err(e) = self.read_obs(&t.get_item(0)?, Target::Obs) {
+            return Ok(Err(e));
+        }
+        let rewards = t.get_item(1)?;
+        let rewards = rewards.cast::<PyArray1<f64>>()?.try_readonly()?;
+        let term = t.get_item(2)?;
+        let term = term.cast::<PyArray1<bool>>()?.try_readonly()?;
+        let trunc = t.get_item(3)?;
+        let trunc = trunc.cast::<PyArray1<bool>>()?.try_readonly()?;
+        let (rewards, term, trunc) = (rewards.as_slice()?, term.as_slice()?, trunc.as_slice()?);
+        if rewards.len() != self.n || term.len() != self.n || trunc.len() != self.n {
+            return Ok(Err(HerdError::EnvFailed {
+                env: self.id.clone(),
+                message: format!("step returned {} rewards for {} environments", rewards.len(), self.n),
+            }));
+        }
+        self.completed.clear();
+        for i in 0..self.n {
+            let r = rewards[i];
+            self.rewards[i] = r as f32;
+            self.terminated[i] = term[i];
+            self.truncated[i] = trunc[i];
+            self.ep_return[i] += r;
+            self.ep_len[i] += 1;
+            if term[i] || trunc[i] {
+                self.completed.push(EpisodeRecord {
+                    env: i,
+                    episode_return: self.ep_return[i],
+                    length: self.ep_len[i],
+                    truncated: trunc[i] && !term[i],
+                });
+                self.ep_return[i] = 0.0;
+                self.ep_len[i] = 0;
+            }
+        }
+        let ended = t.get_item(4)?;
+        if !ended.is_none() {
+            let ended: Vec<usize> = ended.extract()?;
+            if ended.iter().any(|&i| i >= self.n || !(self.terminated[i] || self.truncated[i])) {
+                return Ok(Err(HerdError::EnvFailed {
+                    env: self.id.clone(),
+                    message: format!("final observations for {ended:?}, which did not all end"),
+                }));
+            }
+            if let Err(e) = self.read_obs(&t.get_item(5)?, Target::Final(&ended)) {
+                return Ok(Err(e));
+            }
+        }
+        Ok(Ok(()))
+    }
+}
+
+/// Where [`PyVecEnv::read_obs`] writes.
+#[derive(Debug, Clone, Copy)]
+enum Target<'a> {
+    Obs,
+    /// Rows of the final-observation buffer.
+    Final(&'a [usize]),
+}
+
+impl VectorEnv for PyVecEnv {
+    fn id(&self) -> &str {
+        &self.id
+    }
+    fn num_envs(&self) -> usize {
+        self.n
+    }
+    fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    fn observation_space(&self) -> &Space {
+        &self.observation_space
+    }
+    fn action_space(&self) -> &Space {
+        &self.action_space
+    }
+
+    fn step(&mut self, actions: Actions<'_>) -> Result<()> {
+        actions.validate(self.static_id, self.n, &self.action_space)?;
+        Python::attach(|py| {
+            let written: PyResult<Bound<'_, PyAny>> = match (&self.actions, actions) {
+                (ActionBuffer::Discrete { array, start }, Actions::Discrete(a)) => {
+                    let array = array.bind(py);
+                    array.try_readwrite().map_err(PyErr::from).and_then(|mut w| {
+                        let dst = w.as_slice_mut()?;
+                        for (d, &x) in dst.iter_mut().zip(a) {
+                            *d = x + start;
+                        }
+                        Ok(array.clone().into_any())
+                    })
+                }
+                (ActionBuffer::Continuous(array), Actions::Continuous(a)) => {
+                    let array = array.bind(py);
+                    array.try_readwrite().map_err(PyErr::from).and_then(|mut w| {
+                        w.as_slice_mut()?.copy_from_slice(a);
+                        Ok(array.clone().into_any())
+                    })
+                }
+                // `validate` has matched the kind with the space, and the buffer with the space.
+                _ => unreachable!("actions validated against the action space"),
+            };
+            let out = written
+                .and_then(|a| self.step_fn.bind(py).call1((a,)))
+                .map_err(|e| env_failed(py, &self.id, "step", &e))?;
+            self.read_step(&out).map_err(|e| env_failed(py, &self.id, "reading the step", &e))?
+        })
+    }
+
+    fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+    fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+    fn final_obs_buffer(&self) -> &[f32] {
+        &self.final_obs
+    }
+    fn completed_episodes(&self) -> &[EpisodeRecord] {
+        &self.completed
+    }
+    fn snapshot(&self) -> Result<serde_json::Value> {
+        Err(HerdError::Snapshot(format!(
+            "{}: Python environments cannot be snapshot; deterministic resume needs a native environment",
+            self.id
+        )))
+    }
+    fn restore(&mut self, _snapshot: serde_json::Value) -> Result<()> {
+        Err(HerdError::Snapshot(format!(
+            "{}: Python environments cannot be restored from a snapshot; deterministic resume needs a \
+             native environment",
+            self.id
+        )))
+    }
+}
+
+impl Drop for PyVecEnv {
+    /// Closes the environments (an `AsyncVectorEnv` stops its worker processes).
+    fn drop(&mut self) {
+        Python::attach(|py| {
+            if let Err(e) = self.bridge.bind(py).call_method0("close") {
+                tracing::warn!("{}: closing the Gymnasium environments: {e}", self.id);
+            }
+        });
+    }
+}
