@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 
 use herd_actor::env_check::{compare, random_steps};
-use herd_actor::python::{GymOptions, GymProvider, Vectorization, gym_twin};
+use herd_actor::python::{GymOptions, GymProvider, Vectorization, bench_bridge, gym_twin};
 use herd_core::env::{EnvProvider, VecEnvOptions};
 use herd_core::{Actions, HerdError, Space, VecEnv, VectorEnv};
 
@@ -49,6 +49,33 @@ fn pendulum_through_the_bridge_is_bitwise_the_native_one() {
 #[test]
 fn mountain_car_continuous_through_the_bridge_is_bitwise_the_native_one() {
     exact("MountainCarContinuous-v0", 4, 3);
+}
+
+#[test]
+fn without_the_replayed_resets_the_comparison_finds_the_first_state_differs() {
+    // herd's resets come from its own generator: the same seed is not the same first state.
+    let mut native = VecEnv::make("CartPole-v1", 2, 42, 1).unwrap();
+    let mut bridged = gym(2, 42, "gym:CartPole-v1", opts());
+    let report = compare(&mut native, bridged.as_mut(), 100, 1).unwrap();
+    let d = report.difference.clone().unwrap();
+    assert_eq!((d.step, d.env, d.field), (0, Some(0), "obs"), "{report}");
+    assert!(report.to_string().contains("differ at step 0"), "{report}");
+}
+
+#[test]
+fn the_bridge_benchmark_runs_and_reports_both_loops() {
+    let b = bench_bridge("gym:CartPole-v1", &opts(), &[1, 4], 400, 1).unwrap();
+    assert_eq!(b.rows.len(), 2);
+    assert!(b.rows.iter().all(|r| r.bridge_env_steps_per_s > 0.0 && r.gymnasium_env_steps_per_s > 0.0), "{b}");
+    assert!(b.to_string().contains("overhead"), "{b}");
+}
+
+/// `cargo test … -- --ignored --nocapture bridge_overhead`: the figures of `herd bench bridge`.
+#[test]
+#[ignore = "a benchmark: run it alone, on a quiet machine"]
+fn bridge_overhead() {
+    let b = bench_bridge("gym:CartPole-v1", &opts(), &[1, 16, 256], 200_000, 3).unwrap();
+    println!("{b}");
 }
 
 #[test]

@@ -167,6 +167,14 @@ class Bridge:
         obs_space = self.envs.single_observation_space
         self.spaces = (space_info(obs_space), space_info(self.envs.single_action_space))
         self.discrete_obs = isinstance(obs_space, gym.spaces.Discrete)
+        # Per step, the fewer Python calls the better (a CartPole step is ~25 us of Python):
+        # SyncVectorEnv already hands out float32 observations for a float32 Box and always
+        # float64 rewards and bool flags, so those pass through untouched; Rust checks dtype,
+        # shape and contiguity of whatever it gets.
+        self.obs_pass = (
+            isinstance(obs_space, gym.spaces.Box) and obs_space.dtype == np.float32
+        )
+        self.flags_pass = not asynchronous
         self.n = n
 
     def reset(self, seed):
@@ -180,24 +188,20 @@ class Bridge:
         return np.ascontiguousarray(obs, dtype=np.float32)
 
     def step(self, actions):
-        """(obs, rewards f64, terminated, truncated, ended env indices or None, their final
-        observations or None)."""
+        """(obs, rewards f64, terminated, truncated, final_obs): final_obs None, or indexed by
+        environment, each row where that environment ended its last observation."""
         obs, rewards, terminated, truncated, infos = self.envs.step(actions)
-        ended = None
-        final = None
-        mask = infos.get("_final_obs")
-        if mask is not None and mask.any():
-            ended = np.flatnonzero(mask).tolist()
-            rows = infos["final_obs"]
-            final = self._obs(np.stack([rows[i] for i in ended]))
-        return (
-            self._obs(obs),
-            np.ascontiguousarray(rewards, dtype=np.float64),
-            np.ascontiguousarray(terminated, dtype=np.bool_),
-            np.ascontiguousarray(truncated, dtype=np.bool_),
-            ended,
-            final,
-        )
+        if not self.obs_pass:
+            obs = self._obs(obs)
+        if not self.flags_pass:
+            rewards = np.ascontiguousarray(rewards, dtype=np.float64)
+            terminated = np.ascontiguousarray(terminated, dtype=np.bool_)
+            truncated = np.ascontiguousarray(truncated, dtype=np.bool_)
+        # Rust reads final_obs[i] wherever environment i ended.
+        final = infos.get("final_obs")
+        if final is not None and not self.obs_pass:
+            final = [None if r is None else self._obs(r).reshape(-1) for r in final]
+        return (obs, rewards, terminated, truncated, final)
 
     def close(self):
         self.envs.close()

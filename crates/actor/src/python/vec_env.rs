@@ -135,75 +135,23 @@ impl PyVecEnv {
             let first = bridge
                 .call_method1("reset", (seed,))
                 .map_err(|e| env_failed(py, id, &format!("reset(seed=[{seed} + i])"), &e))?;
-            env.read_obs(&first, Target::Obs)?;
+            write_obs(env.discrete_obs, obs_dim, &first, &mut env.obs)
+                .map_err(|m| HerdError::EnvFailed { env: id.to_string(), message: format!("reset: {m}") })?;
             Ok(env)
         })
-    }
-
-    /// Copies observations (`[rows × …]`) into `target`, rows `rows` (all when `None`).
-    fn read_obs(&mut self, array: &Bound<'_, PyAny>, target: Target<'_>) -> Result<()> {
-        let d = self.obs_dim;
-        let (buf, rows): (&mut [f32], Option<&[usize]>) = match target {
-            Target::Obs => (&mut self.obs, None),
-            Target::Final(rows) => (&mut self.final_obs, Some(rows)),
-        };
-        let count = rows.map_or(self.n, <[usize]>::len);
-        let bad = |what: String| HerdError::EnvFailed { env: self.id.clone(), message: what };
-        match self.discrete_obs {
-            Some(start) => {
-                let a = array.cast::<PyArray1<i64>>().map_err(|e| bad(format!("observations: {e}")))?;
-                let a = a.try_readonly().map_err(|e| bad(format!("observations: {e}")))?;
-                let values = a.as_slice().map_err(|e| bad(format!("observations: {e}")))?;
-                if values.len() != count {
-                    return Err(bad(format!("{} observations for {count} environments", values.len())));
-                }
-                for (k, &v) in values.iter().enumerate() {
-                    let i = rows.map_or(k, |r| r[k]);
-                    let row = &mut buf[i * d..][..d];
-                    let hot = v - start;
-                    if !(0..d as i64).contains(&hot) {
-                        return Err(bad(format!("observation {v} outside Discrete({d}, start={start})")));
-                    }
-                    row.fill(0.0);
-                    row[hot as usize] = 1.0;
-                }
-            }
-            None => {
-                let a = array.cast::<PyArrayDyn<f32>>().map_err(|e| bad(format!("observations: {e}")))?;
-                let a = a.try_readonly().map_err(|e| bad(format!("observations: {e}")))?;
-                let values = a.as_slice().map_err(|e| bad(format!("observations: {e}")))?;
-                if values.len() != count * d {
-                    return Err(bad(format!(
-                        "{} observation components for {count} environments of {d}",
-                        values.len()
-                    )));
-                }
-                match rows {
-                    None => buf.copy_from_slice(values),
-                    Some(rows) => {
-                        for (&i, src) in rows.iter().zip(values.chunks_exact(d)) {
-                            buf[i * d..][..d].copy_from_slice(src);
-                        }
-                    }
-                }
-            }
-        }
-        Ok(())
     }
 
     /// Reads `Bridge.step`'s tuple into the buffers and the episode statistics.
     fn read_step(&mut self, out: &Bound<'_, PyAny>) -> PyResult<Result<()>> {
         let t = out.cast::<PyTuple>()?;
-        if let Err(e) = self.read_obs(&t.get_item(0)?, Target::Obs) {
-            return Ok(Err(e));
+        let failed = |message: String| Ok(Err(HerdError::EnvFailed { env: self.id.clone(), message }));
+        if let Err(m) = write_obs(self.discrete_obs, self.obs_dim, &t.get_item(0)?, &mut self.obs) {
+            return failed(format!("observations: {m}"));
         }
-        let rewards = t.get_item(1)?;
-        let rewards = rewards.cast::<PyArray1<f64>>()?.try_readonly()?;
-        let term = t.get_item(2)?;
-        let term = term.cast::<PyArray1<bool>>()?.try_readonly()?;
-        let trunc = t.get_item(3)?;
-        let trunc = trunc.cast::<PyArray1<bool>>()?.try_readonly()?;
-        let (rewards, term, trunc) = (rewards.as_slice()?, term.as_slice()?, trunc.as_slice()?);
+        let (rewards, term, trunc) = (t.get_item(1)?, t.get_item(2)?, t.get_item(3)?);
+        let rewards = elements(rewards.cast::<PyArray1<f64>>()?)?;
+        let term = elements(term.cast::<PyArray1<bool>>()?)?;
+        let trunc = elements(trunc.cast::<PyArray1<bool>>()?)?;
         if rewards.len() != self.n || term.len() != self.n || trunc.len() != self.n {
             return Ok(Err(HerdError::EnvFailed {
                 env: self.id.clone(),
@@ -229,29 +177,76 @@ impl PyVecEnv {
                 self.ep_len[i] = 0;
             }
         }
-        let ended = t.get_item(4)?;
-        if !ended.is_none() {
-            let ended: Vec<usize> = ended.extract()?;
-            if ended.iter().any(|&i| i >= self.n || !(self.terminated[i] || self.truncated[i])) {
-                return Ok(Err(HerdError::EnvFailed {
-                    env: self.id.clone(),
-                    message: format!("final observations for {ended:?}, which did not all end"),
-                }));
+        // `final_obs[i]` for each environment that ended: its last observation.
+        let final_obs = t.get_item(4)?;
+        let d = self.obs_dim;
+        for i in (0..self.n).filter(|&i| self.terminated[i] || self.truncated[i]) {
+            if final_obs.is_none() {
+                return failed(format!("environment {i} ended but Gymnasium gave no final_obs"));
             }
-            if let Err(e) = self.read_obs(&t.get_item(5)?, Target::Final(&ended)) {
-                return Ok(Err(e));
+            let row = &mut self.final_obs[i * d..][..d];
+            if let Err(m) = write_obs(self.discrete_obs, d, &final_obs.get_item(i)?, row) {
+                return failed(format!("final observation of environment {i}: {m}"));
             }
         }
         Ok(Ok(()))
     }
 }
 
-/// Where [`PyVecEnv::read_obs`] writes.
-#[derive(Debug, Clone, Copy)]
-enum Target<'a> {
-    Obs,
-    /// Rows of the final-observation buffer.
-    Final(&'a [usize]),
+/// The elements of a contiguous numpy array.
+///
+/// numpy's borrow tracking (`try_readonly`) costs a few hundred nanoseconds per array, which
+/// adds up on a ~25 µs CartPole step, so the arrays are read directly instead.
+fn elements<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &'a Bound<'_, numpy::PyArray<T, D>>,
+) -> PyResult<&'a [T]> {
+    // SAFETY: the GIL is held for as long as the slice lives (it borrows `a`, a `Bound`), and
+    // no Python code runs while it does (the callers only copy out of it), so nothing can
+    // write to the array meanwhile; no Rust code holds a mutable numpy borrow of these arrays
+    // (they are fresh results of `Bridge.step`, never handed out).
+    unsafe { a.as_slice() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+}
+
+/// The elements of the action buffer, to write the next actions into.
+fn elements_mut<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &'a Bound<'_, numpy::PyArray<T, D>>,
+) -> PyResult<&'a mut [T]> {
+    // SAFETY: the action buffer is created by `PyVecEnv::build` and only ever passed to
+    // `Bridge.step`, which has returned before the next write; the GIL is held and no Python
+    // code runs while the slice lives, so nothing else reads or writes it meanwhile.
+    unsafe { a.as_slice_mut() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+}
+
+/// Copies a batch of observations (`[rows × …]` float32, or `[rows]` int64 for a `Discrete`
+/// space with `start`, one-hot encoded) into `out` (`rows × d`).
+fn write_obs(discrete_obs: Option<i64>, d: usize, array: &Bound<'_, PyAny>, out: &mut [f32]) -> Result<(), String> {
+    let rows = out.len() / d.max(1);
+    match discrete_obs {
+        Some(start) => {
+            let a = array.cast::<PyArray1<i64>>().map_err(|e| e.to_string())?;
+            let values = elements(a).map_err(|e| e.to_string())?;
+            if values.len() != rows {
+                return Err(format!("{} observations for {rows} environments", values.len()));
+            }
+            for (&v, row) in values.iter().zip(out.chunks_exact_mut(d)) {
+                let hot = v - start;
+                if !(0..d as i64).contains(&hot) {
+                    return Err(format!("observation {v} outside Discrete({d}, start={start})"));
+                }
+                row.fill(0.0);
+                row[hot as usize] = 1.0;
+            }
+        }
+        None => {
+            let a = array.cast::<PyArrayDyn<f32>>().map_err(|e| e.to_string())?;
+            let values = elements(a).map_err(|e| e.to_string())?;
+            if values.len() != out.len() {
+                return Err(format!("{} observation components for {rows} environments of {d}", values.len()));
+            }
+            out.copy_from_slice(values);
+        }
+    }
+    Ok(())
 }
 
 impl VectorEnv for PyVecEnv {
@@ -277,19 +272,18 @@ impl VectorEnv for PyVecEnv {
             let written: PyResult<Bound<'_, PyAny>> = match (&self.actions, actions) {
                 (ActionBuffer::Discrete { array, start }, Actions::Discrete(a)) => {
                     let array = array.bind(py);
-                    array.try_readwrite().map_err(PyErr::from).and_then(|mut w| {
-                        let dst = w.as_slice_mut()?;
+                    elements_mut(array).map(|dst| {
                         for (d, &x) in dst.iter_mut().zip(a) {
                             *d = x + start;
                         }
-                        Ok(array.clone().into_any())
+                        array.clone().into_any()
                     })
                 }
                 (ActionBuffer::Continuous(array), Actions::Continuous(a)) => {
                     let array = array.bind(py);
-                    array.try_readwrite().map_err(PyErr::from).and_then(|mut w| {
-                        w.as_slice_mut()?.copy_from_slice(a);
-                        Ok(array.clone().into_any())
+                    elements_mut(array).map(|dst| {
+                        dst.copy_from_slice(a);
+                        array.clone().into_any()
                     })
                 }
                 // `validate` has matched the kind with the space, and the buffer with the space.
