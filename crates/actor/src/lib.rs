@@ -37,8 +37,11 @@
 
 mod bridge;
 mod collector;
+pub mod env_check;
 mod error;
 mod outbox;
+#[cfg(feature = "python")]
+pub mod python;
 mod session;
 
 use std::path::PathBuf;
