@@ -88,7 +88,11 @@ fn bad_rollouts_are_rejected_counted_and_training_continues() {
     );
 
     let join = rt
-        .block_on(c.join(pb::JoinRequest { protocol_version: PROTOCOL_VERSION, ..Default::default() }))
+        .block_on(c.join(pb::JoinRequest::new(
+            "test".into(),
+            "h".into(),
+            &herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap(),
+        )))
         .unwrap()
         .into_inner();
     let run_id = join.run_id.clone();

@@ -10,6 +10,8 @@ use std::time::{Duration, Instant};
 
 use herd_wire::pb;
 
+pub(crate) mod python;
+
 /// The `herd` binary cargo built for these tests (they belong to herd-cli, its package).
 pub(crate) fn herd_bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_herd"))

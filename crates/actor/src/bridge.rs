@@ -24,7 +24,7 @@ pub(crate) fn add_provider(
         vectorization: bridge.vectorization,
         venv: opts.python_venv.clone(),
     };
-    registry.add_provider(std::sync::Arc::new(crate::python::GymProvider::new(options)?))?;
+    registry.add_provider(std::sync::Arc::new(crate::python::GymProvider::new(options)))?;
     Ok(())
 }
 

@@ -16,7 +16,8 @@ use herd_core::{Actions, HerdError, Space, VecEnv, VectorEnv};
 const EXACT_STEPS: usize = 10_000;
 
 fn opts() -> GymOptions {
-    let venv = std::env::var_os("HERD_PYTHON_VENV").or_else(|| std::env::var_os("VIRTUAL_ENV")).map(PathBuf::from);
+    let venv =
+        std::env::var_os("HERD_PYTHON_VENV").or_else(|| std::env::var_os("VIRTUAL_ENV")).map(PathBuf::from);
     GymOptions { venv, ..GymOptions::default() }
 }
 
@@ -66,7 +67,10 @@ fn without_the_replayed_resets_the_comparison_finds_the_first_state_differs() {
 fn the_bridge_benchmark_runs_and_reports_both_loops() {
     let b = bench_bridge("gym:CartPole-v1", &opts(), &[1, 4], 400, 1).unwrap();
     assert_eq!(b.rows.len(), 2);
-    assert!(b.rows.iter().all(|r| r.bridge_env_steps_per_s > 0.0 && r.gymnasium_env_steps_per_s > 0.0), "{b}");
+    assert!(
+        b.rows.iter().all(|r| r.bridge_env_steps_per_s > 0.0 && r.gymnasium_env_steps_per_s > 0.0),
+        "{b}"
+    );
     assert!(b.to_string().contains("overhead"), "{b}");
 }
 
@@ -103,7 +107,8 @@ fn describe_reads_spaces_time_limit_and_threshold() {
 #[test]
 fn async_vectorisation_gives_the_sync_trajectories() {
     let mut sync = gym(4, 11, "gym:CartPole-v1", opts());
-    let mut asynchronous = gym(4, 11, "gym:CartPole-v1", GymOptions { vectorization: Vectorization::Async, ..opts() });
+    let mut asynchronous =
+        gym(4, 11, "gym:CartPole-v1", GymOptions { vectorization: Vectorization::Async, ..opts() });
     let report = compare(sync.as_mut(), asynchronous.as_mut(), 2000, 5).unwrap();
     assert!(report.identical() && report.episodes > 50, "{report}");
 }

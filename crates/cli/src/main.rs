@@ -1,8 +1,10 @@
 //! `herd`: the command-line tool — `train` (a learner and its actors as child processes),
-//! `eval`, `status`, `health`, `bench`, and the two roles in-process (`learner`, `actor`).
+//! `eval`, `status`, `health`, `env` (list and check environments), `bench`, and the two roles
+//! in-process (`learner`, `actor`).
 
 mod bench;
 mod child;
+mod env;
 mod eval;
 mod health;
 mod status;
@@ -43,11 +45,12 @@ enum Command {
     Status(StatusArgs),
     /// grpc.health.v1 check of a learner: exit 0 when SERVING (container health checks).
     Health(HealthArgs),
-    /// Run a benchmark suite: envs, advantage, policy, e2e (or all of those four), or learning
-    /// (every preset over seeds: time to threshold, final return; minutes per preset).
+    /// Run a benchmark suite: envs, advantage, policy, e2e (or all of those four), learning
+    /// (every preset over seeds: time to threshold, final return; minutes per preset), or
+    /// bridge (the Gymnasium bridge against Gymnasium's own loop; `--features python`).
     Bench {
         /// Which suite.
-        #[arg(value_parser = ["envs", "advantage", "policy", "e2e", "learning", "all"])]
+        #[arg(value_parser = ["envs", "advantage", "policy", "e2e", "learning", "bridge", "all"])]
         suite: String,
         /// Print one JSON object per measurement instead of a table.
         #[arg(long)]
@@ -65,6 +68,9 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         presets: Vec<String>,
     },
+    /// The environments this build can step, and checks of one (`list`, `check`).
+    #[command(subcommand)]
+    Env(env::EnvCommand),
     /// Run the learner role in this process (as `herd-learner`).
     Learner(LearnerArgs),
     /// Run the actor role in this process (as `herd-actor`).
@@ -95,6 +101,11 @@ fn main() -> Result<()> {
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };
             for s in suites {
                 run_suite(s, &opts)?;
+            }
+        }
+        Command::Env(c) => {
+            if !env::env_main(c)? {
+                std::process::exit(1);
             }
         }
         Command::Learner(a) => herd_learner::args::learner_main(a)?,

@@ -192,7 +192,8 @@ mod tests {
             assert!(toml::from_str::<Space>(bad).is_err(), "{bad}");
         }
         // Serialised spaces read back (JSON, as in checkpoints); shared bounds are written once.
-        let cartpole = Space::boxed(vec![-4.8, -f32::MAX, -0.42, -f32::MAX], vec![4.8, f32::MAX, 0.42, f32::MAX]);
+        let cartpole =
+            Space::boxed(vec![-4.8, -f32::MAX, -0.42, -f32::MAX], vec![4.8, f32::MAX, 0.42, f32::MAX]);
         let json = serde_json::to_string(&cartpole).unwrap();
         assert_eq!(serde_json::from_str::<Space>(&json).unwrap(), cartpole);
         let uniform = Space::Box { low: vec![0.0; 6], high: vec![1.0; 6], shape: vec![2, 3] };

@@ -30,17 +30,10 @@ pub use provider::GymProvider;
 pub use twin::gym_twin;
 pub use vec_env::PyVecEnv;
 
-/// How Gymnasium vectorises the environments of one [`PyVecEnv`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Vectorization {
-    /// `gymnasium.vector.SyncVectorEnv`: every environment in the actor's process, stepped one
-    /// after the other (best for cheap environments, where a process hop costs more than a step).
-    #[default]
-    Sync,
-    /// `gymnasium.vector.AsyncVectorEnv`: one forked worker process per environment (for
-    /// environments whose step is expensive enough to pay for the pipes).
-    Async,
-}
+/// How Gymnasium vectorises the environments of one [`PyVecEnv`]: `Sync`
+/// (`SyncVectorEnv`, every environment in the actor's process, best for cheap environments)
+/// or `Async` (`AsyncVectorEnv`, one worker process per environment, for expensive steps).
+pub use herd_core::env::Vectorization;
 
 /// How the bridge builds Gymnasium environments.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]

@@ -85,11 +85,24 @@ impl PyVecEnv {
             let asynchronous = opts.vectorization == Vectorization::Async;
             let bridge = helper
                 .getattr("Bridge")
-                .and_then(|b| b.call1((spec, opts.kwargs_json.as_deref(), opts.imports.clone(), n, asynchronous, reset_states)))
+                .and_then(|b| {
+                    b.call1((
+                        spec,
+                        opts.kwargs_json.as_deref(),
+                        opts.imports.clone(),
+                        n,
+                        asynchronous,
+                        reset_states,
+                    ))
+                })
                 .map_err(|e| env_failed(py, id, &format!("making {n} environments of {spec:?}"), &e))?;
-            let spaces = bridge.getattr("spaces").map_err(|e| env_failed(py, id, "reading the spaces", &e))?;
+            let spaces =
+                bridge.getattr("spaces").map_err(|e| env_failed(py, id, "reading the spaces", &e))?;
             let read = |i: usize| {
-                spaces.get_item(i).and_then(|s| GymSpace::from_info(&s)).map_err(|e| env_failed(py, id, "reading the spaces", &e))
+                spaces
+                    .get_item(i)
+                    .and_then(|s| GymSpace::from_info(&s))
+                    .map_err(|e| env_failed(py, id, "reading the spaces", &e))
             };
             let (gym_obs, gym_act) = (read(0)?, read(1)?);
             let (observation_space, action_space) = match (gym_obs.observation(id), gym_act.action(id)) {
@@ -106,9 +119,9 @@ impl PyVecEnv {
                     array: PyArray1::<i64>::zeros(py, n, false).unbind(),
                     start: gym_act.discrete_start(),
                 },
-                Space::Box { .. } => {
-                    ActionBuffer::Continuous(PyArray2::<f32>::zeros(py, [n, action_space.flat_dim()], false).unbind())
-                }
+                Space::Box { .. } => ActionBuffer::Continuous(
+                    PyArray2::<f32>::zeros(py, [n, action_space.flat_dim()], false).unbind(),
+                ),
             };
             let step_fn = bridge.getattr("step").map_err(|e| env_failed(py, id, "Bridge.step", &e))?;
             let obs_dim = observation_space.observation_dim();
@@ -219,7 +232,12 @@ fn elements_mut<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
 
 /// Copies a batch of observations (`[rows × …]` float32, or `[rows]` int64 for a `Discrete`
 /// space with `start`, one-hot encoded) into `out` (`rows × d`).
-fn write_obs(discrete_obs: Option<i64>, d: usize, array: &Bound<'_, PyAny>, out: &mut [f32]) -> Result<(), String> {
+fn write_obs(
+    discrete_obs: Option<i64>,
+    d: usize,
+    array: &Bound<'_, PyAny>,
+    out: &mut [f32],
+) -> Result<(), String> {
     let rows = out.len() / d.max(1);
     match discrete_obs {
         Some(start) => {
@@ -241,7 +259,10 @@ fn write_obs(discrete_obs: Option<i64>, d: usize, array: &Bound<'_, PyAny>, out:
             let a = array.cast::<PyArrayDyn<f32>>().map_err(|e| e.to_string())?;
             let values = elements(a).map_err(|e| e.to_string())?;
             if values.len() != out.len() {
-                return Err(format!("{} observation components for {rows} environments of {d}", values.len()));
+                return Err(format!(
+                    "{} observation components for {rows} environments of {d}",
+                    values.len()
+                ));
             }
             out.copy_from_slice(values);
         }

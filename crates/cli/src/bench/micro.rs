@@ -45,6 +45,19 @@ pub(crate) struct Measurement {
 }
 
 impl Measurement {
+    /// A figure measured once per round, reported as the best round (min = max = value).
+    #[cfg_attr(not(feature = "python"), allow(dead_code))]
+    pub(crate) fn single(
+        suite: &'static str,
+        name: &str,
+        params: serde_json::Value,
+        value: f64,
+        unit: &'static str,
+        repeats: usize,
+    ) -> Self {
+        Self { suite, name: name.to_string(), params, value, min: value, max: value, unit, repeats }
+    }
+
     fn print(&self, json: bool) {
         if json {
             let line = json!({
@@ -123,7 +136,13 @@ pub(crate) fn run_suite(suite: &str, opts: &BenchOptions) -> Result<Vec<Measurem
         "learning" => {
             super::learning::bench_learning(&opts.learning, opts.json)?;
         }
-        other => anyhow::bail!("unknown suite {other:?}; suites: envs, advantage, policy, e2e, learning"),
+        #[cfg(feature = "python")]
+        "bridge" => super::bridge::bench_bridge_suite(opts, &mut emit)?,
+        #[cfg(not(feature = "python"))]
+        "bridge" => anyhow::bail!("the bridge suite needs herd built with `--features python`"),
+        other => {
+            anyhow::bail!("unknown suite {other:?}; suites: envs, advantage, policy, e2e, learning, bridge")
+        }
     }
     Ok(out)
 }

@@ -21,8 +21,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::LearnerError;
 use check::Check;
 pub use sections::{
-    ActivationName, ActorsConfig, DqnConfig, EnvConfig, ImpalaConfig, LearnerConfig, OptimizerName,
-    PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName, ServerConfig,
+    ActivationName, ActorsConfig, DqnConfig, EnvConfig, ImpalaConfig, LearnerConfig, MAX_MLP_INPUTS,
+    OptimizerName, PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName, ServerConfig,
 };
 
 /// Which learning algorithm the learner runs.
@@ -296,6 +296,48 @@ mod tests {
     use super::*;
 
     const MINIMAL: &str = "algo = \"impala\"\nenv_id = \"CartPole-v1\"\nseed = 1\ntotal_env_steps = 1000\n";
+
+    #[test]
+    fn env_is_filled_for_built_ins_and_required_otherwise() {
+        let c = TrainConfig::parse(MINIMAL, &[]).unwrap();
+        assert_eq!(c.env_info(), herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap());
+        assert_eq!(c.solve_threshold(), 475.0);
+        let own = MINIMAL.replace("CartPole-v1", "Catch-v0");
+        let e = TrainConfig::parse(&own, &[]).unwrap_err().to_string();
+        assert!(
+            e.contains("env.observation_space = missing") && e.contains("env.action_space = missing"),
+            "{e}"
+        );
+        let c = TrainConfig::parse(
+            &format!(
+                "{own}[env]\nobservation_space = {{ kind = \"box\", low = 0.0, high = 1.0, shape = [10, 5] }}\n\
+                 action_space = {{ kind = \"discrete\", n = 3 }}\nsolve_threshold = 0.8\n"
+            ),
+            &[],
+        )
+        .unwrap();
+        let info = c.env_info();
+        assert_eq!((info.observation_space.observation_dim(), info.max_episode_steps), (50, None));
+        // The resolved config reads back to the same run.
+        assert_eq!(TrainConfig::parse(&c.to_toml().unwrap(), &[]).unwrap(), c);
+        for (set, msg) in [
+            ("env.action_space={ kind = \"discrete\", n = 3 }", "CartPole-v1's own Discrete(2)"),
+            ("env.imports=[\"minatar\"]", "empty for a non-gym: id"),
+            ("env.vectorization=\"async\"", "\"sync\" for a non-gym: id"),
+        ] {
+            let e = TrainConfig::parse(MINIMAL, &[set.into()]).unwrap_err().to_string();
+            assert!(e.contains(msg), "{set}: {e}");
+        }
+        let pong = MINIMAL.replace("CartPole-v1", "gym:ALE/Pong-v5")
+            + "[env]\nimports = [\"ale_py\"]\nobservation_space = { kind = \"box\", low = 0.0, high = 255.0, shape = [210, 160, 3] }\naction_space = { kind = \"discrete\", n = 6 }\n";
+        let e = TrainConfig::parse(&pong, &[]).unwrap_err().to_string();
+        assert!(e.contains("100800 components") && e.contains("CNN"), "{e}");
+        let ram =
+            pong.replace("shape = [210, 160, 3]", "shape = [128]") + "kwargs = { obs_type = \"ram\" }\n";
+        let c = TrainConfig::parse(&ram, &[]).unwrap();
+        assert_eq!(c.env_description().bridge.kwargs_json.as_deref(), Some("{\"obs_type\":\"ram\"}"));
+        assert_eq!(c.env_description().bridge.imports, vec!["ale_py".to_string()]);
+    }
 
     #[test]
     fn defaults_fill_in_and_overrides_reach_every_level() {

@@ -9,6 +9,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::check::Check;
 
+/// The largest flattened observation an MLP policy takes (a 128 × 128 greyscale frame is
+/// 16 384; an Atari frame, 100 800, is not an MLP's input).
+pub const MAX_MLP_INPUTS: usize = 65_536;
+
 /// The environment (`[env]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -73,6 +77,19 @@ impl EnvConfig {
                 key,
                 "missing",
                 format_args!("given for {id:?}, which is not built in (`herd env check {id}` prints it)"),
+            );
+        }
+        if let Some(obs) = &self.observation_space {
+            let dim = obs.observation_dim();
+            c.require(
+                dim <= MAX_MLP_INPUTS,
+                "observation_space",
+                format_args!("{obs} ({dim} components)"),
+                format_args!(
+                    "at most {MAX_MLP_INPUTS} components for herd's MLP policies: an image this size needs a CNN \
+                     policy, which herd does not have yet; use a smaller observation (Atari: \
+                     kwargs = {{ obs_type = \"ram\" }}, or a resizing wrapper)"
+                ),
             );
         }
         if let Some(Space::Box { shape, .. }) = &self.action_space {

@@ -7,7 +7,7 @@ mod env;
 mod run;
 
 pub use algorithms::{DqnConfig, ImpalaConfig, OptimizerName, PpoConfig, PpoMode, SacConfig, ScheduleName};
-pub use env::EnvConfig;
+pub use env::{EnvConfig, MAX_MLP_INPUTS};
 pub use run::{ActivationName, ActorsConfig, LearnerConfig, PolicyConfig, ReplayConfig, ServerConfig};
 
 #[cfg(test)]

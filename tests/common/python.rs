@@ -1,0 +1,118 @@
+//! The Gymnasium bridge's test setup: a `herd` built with `--features python` (cargo builds it
+//! into `target/python-bridge`; a no-op when it is up to date) and a Python venv with the
+//! pinned packages of `python/requirements.txt` (`HERD_PYTHON_VENV`, or one made under
+//! `target/python-venv`).
+//!
+//! Without a CPython whose shared libpython exists, the tests print `SKIPPED:` and the reason
+//! — unless `HERD_REQUIRE_PYTHON=1` (as `.ci/run` sets where it finds one), where that is a
+//! failure. Any other failure (the build, pip) always fails the test.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// What the bridge tests run: the Python-enabled `herd` and the venv.
+#[derive(Debug, Clone)]
+pub(crate) struct Bridge {
+    pub herd: PathBuf,
+    pub venv: PathBuf,
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
+}
+
+/// The interpreter the bridge links: `PYO3_PYTHON`, else Debian's `/usr/bin/python3`, else
+/// `python3`, if it has a shared libpython; `Err(why)` otherwise.
+fn python() -> Result<String, String> {
+    let candidates: Vec<String> = std::env::var("PYO3_PYTHON")
+        .into_iter()
+        .chain(["/usr/bin/python3".to_string(), "python3".to_string()])
+        .collect();
+    for py in &candidates {
+        let probe = Command::new(py)
+            .args([
+                "-c",
+                "import sysconfig, os; d = sysconfig.get_config_var('LIBDIR') or ''; \
+                 l = sysconfig.get_config_var('LDLIBRARY') or ''; \
+                 print(int(bool(sysconfig.get_config_var('Py_ENABLE_SHARED')) and os.path.exists(os.path.join(d, l))))",
+            ])
+            .output();
+        if let Ok(out) = probe
+            && out.status.success()
+            && String::from_utf8_lossy(&out.stdout).trim() == "1"
+        {
+            return Ok(py.clone());
+        }
+    }
+    Err(format!("no CPython with a shared libpython among {candidates:?}"))
+}
+
+/// The interpreter the bridge was built against (for nested cargo runs).
+pub(crate) fn interpreter() -> String {
+    python().unwrap_or_else(|why| panic!("{why}"))
+}
+
+fn setup() -> Result<Bridge, String> {
+    let py = python()?;
+    let root = repo();
+    let target = std::env::var("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|_| root.join("target"));
+    let target = if target.is_absolute() { target } else { root.join(target) };
+    let bridge_target = target.join("python-bridge");
+    let status = Command::new(env!("CARGO"))
+        .current_dir(&root)
+        .env("PYO3_PYTHON", &py)
+        .env_remove("CARGO_TARGET_DIR")
+        .args([
+            "build",
+            "--locked",
+            "--profile",
+            "test",
+            "-p",
+            "herd-cli",
+            "--features",
+            "python",
+            "--target-dir",
+        ])
+        .arg(&bridge_target)
+        .status()
+        .expect("running cargo");
+    assert!(status.success(), "building herd with --features python failed ({status})");
+    let herd = bridge_target.join("debug/herd");
+    let venv = match std::env::var_os("HERD_PYTHON_VENV") {
+        Some(v) => PathBuf::from(v),
+        None => {
+            let v = target.join("python-venv");
+            let stamp = v.join("requirements.txt");
+            let want = std::fs::read_to_string(root.join("python/requirements.txt")).unwrap();
+            if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
+                let ok = Command::new(&py).args(["-m", "venv"]).arg(&v).status().map(|s| s.success());
+                assert!(matches!(ok, Ok(true)), "{py} -m venv {} failed", v.display());
+                let ok = Command::new(v.join("bin/pip"))
+                    .args(["install", "--quiet", "-r"])
+                    .arg(root.join("python/requirements.txt"))
+                    .status()
+                    .map(|s| s.success());
+                assert!(matches!(ok, Ok(true)), "pip install -r python/requirements.txt failed");
+                std::fs::write(&stamp, want).unwrap();
+            }
+            v
+        }
+    };
+    Ok(Bridge { herd, venv })
+}
+
+/// The bridge, or `None` (after printing `SKIPPED:`) where no libpython exists.
+pub(crate) fn bridge(test: &str) -> Option<Bridge> {
+    static SETUP: OnceLock<Result<Bridge, String>> = OnceLock::new();
+    match SETUP.get_or_init(setup) {
+        Ok(b) => Some(b.clone()),
+        Err(why) if std::env::var("HERD_REQUIRE_PYTHON").as_deref() == Ok("1") => {
+            panic!("HERD_REQUIRE_PYTHON=1 but {why}")
+        }
+        Err(why) => {
+            eprintln!("SKIPPED: {test}: {why}");
+            None
+        }
+    }
+}
