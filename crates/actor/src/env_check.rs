@@ -115,7 +115,9 @@ fn first_diff<T: PartialEq + fmt::Debug>(
 ) -> Option<Difference> {
     let at = a.iter().zip(b).position(|(x, y)| !same(x, y))?;
     let env = at / width.max(1);
-    let row = |v: &[T]| if width == 1 { format!("{:?}", v[at]) } else { format!("{:?}", &v[env * width..][..width]) };
+    let row = |v: &[T]| {
+        if width == 1 { format!("{:?}", v[at]) } else { format!("{:?}", &v[env * width..][..width]) }
+    };
     Some(Difference { step, env: Some(env), field, a: row(a), b: row(b) })
 }
 
@@ -158,7 +160,12 @@ fn diff_state(step: usize, a: &dyn VectorEnv, b: &dyn VectorEnv) -> Option<Diffe
 /// the completed episodes after the reset and after every step; stops at the first difference.
 ///
 /// An error of either environment's step is returned as it is.
-pub fn compare(a: &mut dyn VectorEnv, b: &mut dyn VectorEnv, steps: usize, rng_seed: u64) -> Result<CompareReport> {
+pub fn compare(
+    a: &mut dyn VectorEnv,
+    b: &mut dyn VectorEnv,
+    steps: usize,
+    rng_seed: u64,
+) -> Result<CompareReport> {
     let mut report = CompareReport {
         ids: (a.id().to_string(), b.id().to_string()),
         num_envs: a.num_envs(),
@@ -167,14 +174,21 @@ pub fn compare(a: &mut dyn VectorEnv, b: &mut dyn VectorEnv, steps: usize, rng_s
         difference: None,
     };
     let shape = |v: &dyn VectorEnv| {
-        format!("{} × {} obs {} actions {}", v.num_envs(), v.obs_dim(), v.observation_space(), v.action_space())
+        format!(
+            "{} × {} obs {} actions {}",
+            v.num_envs(),
+            v.obs_dim(),
+            v.observation_space(),
+            v.action_space()
+        )
     };
     if a.num_envs() != b.num_envs()
         || a.obs_dim() != b.obs_dim()
         || a.observation_space() != b.observation_space()
         || a.action_space() != b.action_space()
     {
-        report.difference = Some(Difference { step: 0, env: None, field: "spaces", a: shape(a), b: shape(b) });
+        report.difference =
+            Some(Difference { step: 0, env: None, field: "spaces", a: shape(a), b: shape(b) });
         return Ok(report);
     }
     if let Some(d) = diff_state(0, a, b) {

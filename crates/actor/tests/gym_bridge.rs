@@ -4,6 +4,7 @@
 //! `VIRTUAL_ENV` (e.g. `HERD_PYTHON_VENV=/work/main/.py-venv`), and herd-actor built with
 //! `--features python` (`PYO3_PYTHON` naming the interpreter to link).
 #![cfg(feature = "python")]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::PathBuf;
 
@@ -16,7 +17,8 @@ use herd_core::{Actions, HerdError, Space, VecEnv, VectorEnv};
 const EXACT_STEPS: usize = 10_000;
 
 fn opts() -> GymOptions {
-    let venv = std::env::var_os("HERD_PYTHON_VENV").or_else(|| std::env::var_os("VIRTUAL_ENV")).map(PathBuf::from);
+    let venv =
+        std::env::var_os("HERD_PYTHON_VENV").or_else(|| std::env::var_os("VIRTUAL_ENV")).map(PathBuf::from);
     GymOptions { venv, ..GymOptions::default() }
 }
 
@@ -66,7 +68,10 @@ fn without_the_replayed_resets_the_comparison_finds_the_first_state_differs() {
 fn the_bridge_benchmark_runs_and_reports_both_loops() {
     let b = bench_bridge("gym:CartPole-v1", &opts(), &[1, 4], 400, 1).unwrap();
     assert_eq!(b.rows.len(), 2);
-    assert!(b.rows.iter().all(|r| r.bridge_env_steps_per_s > 0.0 && r.gymnasium_env_steps_per_s > 0.0), "{b}");
+    assert!(
+        b.rows.iter().all(|r| r.bridge_env_steps_per_s > 0.0 && r.gymnasium_env_steps_per_s > 0.0),
+        "{b}"
+    );
     assert!(b.to_string().contains("overhead"), "{b}");
 }
 
@@ -103,7 +108,8 @@ fn describe_reads_spaces_time_limit_and_threshold() {
 #[test]
 fn async_vectorisation_gives_the_sync_trajectories() {
     let mut sync = gym(4, 11, "gym:CartPole-v1", opts());
-    let mut asynchronous = gym(4, 11, "gym:CartPole-v1", GymOptions { vectorization: Vectorization::Async, ..opts() });
+    let mut asynchronous =
+        gym(4, 11, "gym:CartPole-v1", GymOptions { vectorization: Vectorization::Async, ..opts() });
     let report = compare(sync.as_mut(), asynchronous.as_mut(), 2000, 5).unwrap();
     assert!(report.identical() && report.episodes > 50, "{report}");
 }
@@ -238,4 +244,18 @@ fn an_entry_point_with_kwargs_and_a_bool_image_observation_steps() {
     assert_eq!(v.obs_dim(), 400);
     let stats = random_steps(v.as_mut(), 300, 2).unwrap();
     assert!(stats.obs_min == 0.0 && stats.obs_max == 1.0 && stats.episodes > 0, "{stats}");
+}
+
+#[test]
+fn an_atari_image_observation_is_converted_to_float32_with_its_shape() {
+    let o = GymOptions { imports: vec!["ale_py".into()], ..opts() };
+    let info = GymProvider::new(o.clone()).describe("gym:ALE/Pong-v5").unwrap();
+    assert!(
+        matches!(&info.observation_space, Space::Box { shape, .. } if shape == &[210, 160, 3]),
+        "{info:?}"
+    );
+    assert_eq!(info.action_space, Space::Discrete { n: 6 });
+    let mut v = gym(2, 0, "gym:ALE/Pong-v5", o);
+    let stats = random_steps(v.as_mut(), 50, 4).unwrap();
+    assert!(stats.obs_min >= 0.0 && stats.obs_max <= 255.0 && stats.obs_max > 1.0, "{stats}");
 }

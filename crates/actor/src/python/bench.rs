@@ -105,7 +105,9 @@ pub fn bench_bridge(
                     .helper
                     .bind(py)
                     .getattr("gymnasium_step_seconds")
-                    .and_then(|f| f.call1((spec, opts.kwargs_json.as_deref(), opts.imports.clone(), n, 0, steps, array)))
+                    .and_then(|f| {
+                        f.call1((spec, opts.kwargs_json.as_deref(), opts.imports.clone(), n, 0, steps, array))
+                    })
                     .and_then(|s| s.extract::<f64>())
                     .map_err(|e| env_failed(py, id, "timing SyncVectorEnv", &e))
             })?;

@@ -37,10 +37,9 @@ fn chosen_venv(explicit: Option<&Path>) -> Option<PathBuf> {
 pub(crate) fn interpreter(env: &str, venv: Option<&Path>) -> Result<&'static Interpreter, HerdError> {
     let wanted = chosen_venv(venv);
     let setup = INTERPRETER.get_or_init(|| set_up(wanted.clone()));
-    let interp = setup.as_ref().map_err(|message| HerdError::EnvFailed {
-        env: env.to_string(),
-        message: message.clone(),
-    })?;
+    let interp = setup
+        .as_ref()
+        .map_err(|message| HerdError::EnvFailed { env: env.to_string(), message: message.clone() })?;
     if venv.is_some() && interp.venv != wanted {
         return Err(HerdError::EnvFailed {
             env: env.to_string(),

@@ -22,7 +22,9 @@ impl GymSpace {
         let t = info.cast::<PyTuple>()?;
         let kind: String = t.get_item(0)?.extract()?;
         Ok(match kind.as_str() {
-            "discrete" => GymSpace::Discrete { n: t.get_item(1)?.extract()?, start: t.get_item(2)?.extract()? },
+            "discrete" => {
+                GymSpace::Discrete { n: t.get_item(1)?.extract()?, start: t.get_item(2)?.extract()? }
+            }
             "box" => GymSpace::Box {
                 low: f32s(&t.get_item(1)?)?,
                 high: f32s(&t.get_item(2)?)?,

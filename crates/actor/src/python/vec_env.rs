@@ -85,11 +85,24 @@ impl PyVecEnv {
             let asynchronous = opts.vectorization == Vectorization::Async;
             let bridge = helper
                 .getattr("Bridge")
-                .and_then(|b| b.call1((spec, opts.kwargs_json.as_deref(), opts.imports.clone(), n, asynchronous, reset_states)))
+                .and_then(|b| {
+                    b.call1((
+                        spec,
+                        opts.kwargs_json.as_deref(),
+                        opts.imports.clone(),
+                        n,
+                        asynchronous,
+                        reset_states,
+                    ))
+                })
                 .map_err(|e| env_failed(py, id, &format!("making {n} environments of {spec:?}"), &e))?;
-            let spaces = bridge.getattr("spaces").map_err(|e| env_failed(py, id, "reading the spaces", &e))?;
+            let spaces =
+                bridge.getattr("spaces").map_err(|e| env_failed(py, id, "reading the spaces", &e))?;
             let read = |i: usize| {
-                spaces.get_item(i).and_then(|s| GymSpace::from_info(&s)).map_err(|e| env_failed(py, id, "reading the spaces", &e))
+                spaces
+                    .get_item(i)
+                    .and_then(|s| GymSpace::from_info(&s))
+                    .map_err(|e| env_failed(py, id, "reading the spaces", &e))
             };
             let (gym_obs, gym_act) = (read(0)?, read(1)?);
             let (observation_space, action_space) = match (gym_obs.observation(id), gym_act.action(id)) {
@@ -106,9 +119,9 @@ impl PyVecEnv {
                     array: PyArray1::<i64>::zeros(py, n, false).unbind(),
                     start: gym_act.discrete_start(),
                 },
-                Space::Box { .. } => {
-                    ActionBuffer::Continuous(PyArray2::<f32>::zeros(py, [n, action_space.flat_dim()], false).unbind())
-                }
+                Space::Box { .. } => ActionBuffer::Continuous(
+                    PyArray2::<f32>::zeros(py, [n, action_space.flat_dim()], false).unbind(),
+                ),
             };
             let step_fn = bridge.getattr("step").map_err(|e| env_failed(py, id, "Bridge.step", &e))?;
             let obs_dim = observation_space.observation_dim();
@@ -207,19 +220,28 @@ fn elements<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     unsafe { a.as_slice() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
 }
 
-/// The elements of the action buffer, to write the next actions into.
-fn elements_mut<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    a: &'a Bound<'_, numpy::PyArray<T, D>>,
-) -> PyResult<&'a mut [T]> {
+/// Writes the next actions into the action buffer with `write`.
+fn write_actions<T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &Bound<'_, numpy::PyArray<T, D>>,
+    write: impl FnOnce(&mut [T]),
+) -> PyResult<()> {
     // SAFETY: the action buffer is created by `PyVecEnv::build` and only ever passed to
     // `Bridge.step`, which has returned before the next write; the GIL is held and no Python
-    // code runs while the slice lives, so nothing else reads or writes it meanwhile.
-    unsafe { a.as_slice_mut() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+    // code runs while the slice lives (within this call), so nothing else reads or writes it.
+    let dst =
+        unsafe { a.as_slice_mut() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+    write(dst);
+    Ok(())
 }
 
 /// Copies a batch of observations (`[rows × …]` float32, or `[rows]` int64 for a `Discrete`
 /// space with `start`, one-hot encoded) into `out` (`rows × d`).
-fn write_obs(discrete_obs: Option<i64>, d: usize, array: &Bound<'_, PyAny>, out: &mut [f32]) -> Result<(), String> {
+fn write_obs(
+    discrete_obs: Option<i64>,
+    d: usize,
+    array: &Bound<'_, PyAny>,
+    out: &mut [f32],
+) -> Result<(), String> {
     let rows = out.len() / d.max(1);
     match discrete_obs {
         Some(start) => {
@@ -241,7 +263,10 @@ fn write_obs(discrete_obs: Option<i64>, d: usize, array: &Bound<'_, PyAny>, out:
             let a = array.cast::<PyArrayDyn<f32>>().map_err(|e| e.to_string())?;
             let values = elements(a).map_err(|e| e.to_string())?;
             if values.len() != out.len() {
-                return Err(format!("{} observation components for {rows} environments of {d}", values.len()));
+                return Err(format!(
+                    "{} observation components for {rows} environments of {d}",
+                    values.len()
+                ));
             }
             out.copy_from_slice(values);
         }
@@ -272,19 +297,16 @@ impl VectorEnv for PyVecEnv {
             let written: PyResult<Bound<'_, PyAny>> = match (&self.actions, actions) {
                 (ActionBuffer::Discrete { array, start }, Actions::Discrete(a)) => {
                     let array = array.bind(py);
-                    elements_mut(array).map(|dst| {
+                    write_actions(array, |dst| {
                         for (d, &x) in dst.iter_mut().zip(a) {
                             *d = x + start;
                         }
-                        array.clone().into_any()
                     })
+                    .map(|()| array.clone().into_any())
                 }
                 (ActionBuffer::Continuous(array), Actions::Continuous(a)) => {
                     let array = array.bind(py);
-                    elements_mut(array).map(|dst| {
-                        dst.copy_from_slice(a);
-                        array.clone().into_any()
-                    })
+                    write_actions(array, |dst| dst.copy_from_slice(a)).map(|()| array.clone().into_any())
                 }
                 // `validate` has matched the kind with the space, and the buffer with the space.
                 _ => unreachable!("actions validated against the action space"),
