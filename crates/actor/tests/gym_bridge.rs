@@ -4,6 +4,7 @@
 //! `VIRTUAL_ENV` (e.g. `HERD_PYTHON_VENV=/work/main/.py-venv`), and herd-actor built with
 //! `--features python` (`PYO3_PYTHON` naming the interpreter to link).
 #![cfg(feature = "python")]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::PathBuf;
 
@@ -243,4 +244,18 @@ fn an_entry_point_with_kwargs_and_a_bool_image_observation_steps() {
     assert_eq!(v.obs_dim(), 400);
     let stats = random_steps(v.as_mut(), 300, 2).unwrap();
     assert!(stats.obs_min == 0.0 && stats.obs_max == 1.0 && stats.episodes > 0, "{stats}");
+}
+
+#[test]
+fn an_atari_image_observation_is_converted_to_float32_with_its_shape() {
+    let o = GymOptions { imports: vec!["ale_py".into()], ..opts() };
+    let info = GymProvider::new(o.clone()).describe("gym:ALE/Pong-v5").unwrap();
+    assert!(
+        matches!(&info.observation_space, Space::Box { shape, .. } if shape == &[210, 160, 3]),
+        "{info:?}"
+    );
+    assert_eq!(info.action_space, Space::Discrete { n: 6 });
+    let mut v = gym(2, 0, "gym:ALE/Pong-v5", o);
+    let stats = random_steps(v.as_mut(), 50, 4).unwrap();
+    assert!(stats.obs_min >= 0.0 && stats.obs_max <= 255.0 && stats.obs_max > 1.0, "{stats}");
 }

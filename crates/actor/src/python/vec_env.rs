@@ -220,14 +220,18 @@ fn elements<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
     unsafe { a.as_slice() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
 }
 
-/// The elements of the action buffer, to write the next actions into.
-fn elements_mut<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    a: &'a Bound<'_, numpy::PyArray<T, D>>,
-) -> PyResult<&'a mut [T]> {
+/// Writes the next actions into the action buffer with `write`.
+fn write_actions<T: numpy::Element, D: numpy::ndarray::Dimension>(
+    a: &Bound<'_, numpy::PyArray<T, D>>,
+    write: impl FnOnce(&mut [T]),
+) -> PyResult<()> {
     // SAFETY: the action buffer is created by `PyVecEnv::build` and only ever passed to
     // `Bridge.step`, which has returned before the next write; the GIL is held and no Python
-    // code runs while the slice lives, so nothing else reads or writes it meanwhile.
-    unsafe { a.as_slice_mut() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))
+    // code runs while the slice lives (within this call), so nothing else reads or writes it.
+    let dst =
+        unsafe { a.as_slice_mut() }.map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+    write(dst);
+    Ok(())
 }
 
 /// Copies a batch of observations (`[rows × …]` float32, or `[rows]` int64 for a `Discrete`
@@ -293,19 +297,16 @@ impl VectorEnv for PyVecEnv {
             let written: PyResult<Bound<'_, PyAny>> = match (&self.actions, actions) {
                 (ActionBuffer::Discrete { array, start }, Actions::Discrete(a)) => {
                     let array = array.bind(py);
-                    elements_mut(array).map(|dst| {
+                    write_actions(array, |dst| {
                         for (d, &x) in dst.iter_mut().zip(a) {
                             *d = x + start;
                         }
-                        array.clone().into_any()
                     })
+                    .map(|()| array.clone().into_any())
                 }
                 (ActionBuffer::Continuous(array), Actions::Continuous(a)) => {
                     let array = array.bind(py);
-                    elements_mut(array).map(|dst| {
-                        dst.copy_from_slice(a);
-                        array.clone().into_any()
-                    })
+                    write_actions(array, |dst| dst.copy_from_slice(a)).map(|()| array.clone().into_any())
                 }
                 // `validate` has matched the kind with the space, and the buffer with the space.
                 _ => unreachable!("actions validated against the action space"),
