@@ -50,10 +50,15 @@ def setup(venv):
 
 
 def import_modules(imports):
-    """Imports each entry: a module name, or a path to a `.py` file (its directory is put on
-    `sys.path`, so that worker processes can import it by name too)."""
+    """Imports each entry: a module name, a path to a `.py` file (its directory is put on
+    `sys.path`, so that worker processes can import it by name too), or `module:function`,
+    which is imported and then called with no arguments (for packages that register their
+    environments in a function, like MinAtar's `minatar.gym:register_envs`)."""
     for name in imports:
-        if name.endswith(".py"):
+        if ":" in name and not name.endswith(".py"):
+            module_name, function = name.split(":", 1)
+            getattr(importlib.import_module(module_name), function)()
+        elif name.endswith(".py"):
             path = os.path.abspath(name)
             directory, file = os.path.split(path)
             if directory not in sys.path:

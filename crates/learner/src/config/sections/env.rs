@@ -32,7 +32,8 @@ pub struct EnvConfig {
     /// Mean return over the last 20 episodes at which the run counts as solved.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub solve_threshold: Option<f64>,
-    /// `gym:` ids: Python modules the actor imports first (they register their environments).
+    /// `gym:` ids: Python modules the actor imports first (they register their environments);
+    /// `module:function` also calls the function, a `.py` path imports that file.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub imports: Vec<String>,
     /// `gym:` ids: keyword arguments of `gymnasium.make` or of the entry point.
@@ -76,7 +77,10 @@ impl EnvConfig {
                 given.is_some(),
                 key,
                 "missing",
-                format_args!("given for {id:?}, which is not built in (`herd env check {id}` prints it)"),
+                format_args!(
+                    "given for env_id {id:?}, which is not built in ({}; `herd env check {id}` prints the spaces)",
+                    herd_core::env::BUILTINS.iter().map(|b| b.id).collect::<Vec<_>>().join(", ")
+                ),
             );
         }
         if let Some(obs) = &self.observation_space {
