@@ -94,9 +94,11 @@ fn env_check_prints_the_config_block_and_refuses_what_it_cannot_step() {
     let printed: toml::Table = toml::from_str(&block).unwrap_or_else(|e| panic!("{e}: {block}"));
     let preset: toml::Table =
         toml::from_str(&std::fs::read_to_string(repo("configs/gym-cartpole-impala.toml")).unwrap()).unwrap();
-    for key in ["observation_space", "action_space", "max_episode_steps"] {
-        assert_eq!(printed["env"][key].to_string(), preset["env"][key].to_string(), "{key}: {t}");
+    for key in ["observation_space", "action_space"] {
+        let space = |t: &toml::Table| t["env"][key].clone().try_into::<herd_core::Space>().unwrap();
+        assert_eq!(space(&printed), space(&preset), "{key}: {t}");
     }
+    assert_eq!(printed["env"]["max_episode_steps"], preset["env"]["max_episode_steps"], "{t}");
     assert!(t.contains("episodes"), "{t}");
     // Unknown ids and packages, and spaces herd cannot train on, are clear errors.
     let out = herd(&b).args(["env", "check", "gym:NoSuchEnv-v0"]).output().unwrap();
@@ -307,11 +309,10 @@ fn a_broken_environment_stops_the_actor_with_the_reason() {
 fn the_bridge_crates_own_tests_pass() {
     let Some(b) = bridge("the_bridge_crates_own_tests_pass") else { return };
     let target = b.herd.parent().unwrap().parent().unwrap();
-    let out = Command::new(env!("CARGO"))
+    let out = common::python::cargo()
         .current_dir(repo(""))
         .env("HERD_PYTHON_VENV", &b.venv)
         .env("PYO3_PYTHON", common::python::interpreter())
-        .env_remove("CARGO_TARGET_DIR")
         .args(["test", "--locked", "-p", "herd-actor", "--features", "python", "--target-dir"])
         .arg(target)
         .output()

@@ -48,6 +48,22 @@ fn python() -> Result<String, String> {
     Err(format!("no CPython with a shared libpython among {candidates:?}"))
 }
 
+/// A cargo command with the environment the shell gave this test run, less what cargo set
+/// for the test itself (`CARGO_PKG_*`, `CARGO_MANIFEST_DIR`, …): build scripts that watch
+/// such variables would otherwise rebuild their crates on every nested run.
+pub(crate) fn cargo() -> Command {
+    let mut c = Command::new(env!("CARGO"));
+    for (key, _) in std::env::vars_os() {
+        if let Some(k) = key.to_str()
+            && k.starts_with("CARGO_")
+            && !matches!(k, "CARGO_HOME" | "CARGO_NET_OFFLINE")
+        {
+            c.env_remove(k);
+        }
+    }
+    c
+}
+
 /// The interpreter the bridge was built against (for nested cargo runs).
 pub(crate) fn interpreter() -> String {
     python().unwrap_or_else(|why| panic!("{why}"))
@@ -59,10 +75,9 @@ fn setup() -> Result<Bridge, String> {
     let target = std::env::var("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|_| root.join("target"));
     let target = if target.is_absolute() { target } else { root.join(target) };
     let bridge_target = target.join("python-bridge");
-    let status = Command::new(env!("CARGO"))
+    let status = cargo()
         .current_dir(&root)
         .env("PYO3_PYTHON", &py)
-        .env_remove("CARGO_TARGET_DIR")
         .args([
             "build",
             "--locked",

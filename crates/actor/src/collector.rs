@@ -10,7 +10,7 @@ use herd_core::env::VectorEnv;
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
 use herd_core::policy::{ActBatch, Behaviour, Exploration, random_actions};
 use herd_core::rollout::Rollout;
-use herd_core::{HerdRng, Space};
+use herd_core::{HerdError, HerdRng, Space};
 use herd_wire::{pb, rollout_to_wire};
 use rand::SeedableRng;
 use tokio::sync::watch;
@@ -78,6 +78,7 @@ pub(crate) fn stepping_loop(
     // One set of buffers, cleared for each unroll (no allocation per rollout once warm).
     let mut r = Rollout { actor_id: join.actor_id, sequence, ..Rollout::with_capacity(t, b, o, &space) };
     let mut first_unroll = true;
+    let mut snapshot_warned = false;
     // Rollouts sent with the current weights version (on-policy waiting).
     let mut sent_this_version = 0u32;
     while !stop.load(Ordering::Acquire) {
@@ -148,14 +149,28 @@ pub(crate) fn stepping_loop(
         r.obs.extend_from_slice(venv.obs());
         sequence += 1;
         r.actor_state = if join.synchronous {
-            let snap = ActorSnapshot {
-                venv: venv.snapshot()?,
-                rng: rng.clone(),
-                random_steps_left,
-                next_sequence: sequence,
-                noise: pink.clone(),
-            };
-            serde_json::to_vec(&snap)?
+            match venv.snapshot() {
+                Ok(venv) => {
+                    let snap = ActorSnapshot {
+                        venv,
+                        rng: rng.clone(),
+                        random_steps_left,
+                        next_sequence: sequence,
+                        noise: pink.clone(),
+                    };
+                    serde_json::to_vec(&snap)?
+                }
+                // Lockstep and seeding still make the run reproducible; only an exact resume
+                // of this actor mid-run is lost (a resumed learner gets no state to hand back).
+                Err(HerdError::Snapshot(why)) => {
+                    if !snapshot_warned {
+                        tracing::warn!("deterministic mode without an exact actor resume: {why}");
+                        snapshot_warned = true;
+                    }
+                    Vec::new()
+                }
+                Err(e) => return Err(e.into()),
+            }
         } else {
             Vec::new()
         };

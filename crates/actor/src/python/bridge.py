@@ -49,6 +49,11 @@ def setup(venv):
     return (sys.version, sys.executable, sys.prefix, site_dir, gymnasium.__version__, None)
 
 
+# The `module:function` entries already called in this interpreter (once each: registering
+# the same ids twice makes Gymnasium warn).
+_CALLED = set()
+
+
 def import_modules(imports):
     """Imports each entry: a module name, a path to a `.py` file (its directory is put on
     `sys.path`, so that worker processes can import it by name too), or `module:function`,
@@ -57,7 +62,10 @@ def import_modules(imports):
     for name in imports:
         if ":" in name and not name.endswith(".py"):
             module_name, function = name.split(":", 1)
-            getattr(importlib.import_module(module_name), function)()
+            module = importlib.import_module(module_name)
+            if name not in _CALLED:
+                getattr(module, function)()
+                _CALLED.add(name)
         elif name.endswith(".py"):
             path = os.path.abspath(name)
             directory, file = os.path.split(path)

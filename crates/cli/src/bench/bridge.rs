@@ -71,7 +71,7 @@ pub(crate) fn bench_bridge_suite(opts: &BenchOptions, emit: &mut impl FnMut(Meas
 fn with_policy(venv: &mut dyn VectorEnv, env_steps: usize, rounds: usize) -> Result<f64> {
     let n = venv.num_envs();
     let spec = PolicySpec::new(venv.obs_dim(), Space::Discrete { n: 2 });
-    let mut policy = Behaviour::ActorCritic(ActorCritic::new(spec, 0)?);
+    let policy = Behaviour::ActorCritic(ActorCritic::new(spec, 0)?);
     let mut rng = HerdRng::seed_from_u64(0);
     let mut act = ActBatch::default();
     let steps = (env_steps / n).max(50);
