@@ -51,6 +51,7 @@ impl Actions<'_> {
     /// Checks a batch for `n` environments of `env` acting in `space`: the right kind and
     /// length, discrete actions in `0..n`, continuous components finite. Every
     /// [`crate::VectorEnv`] checks its actions with this before any environment moves.
+    #[inline]
     pub fn validate(self, env: &'static str, n: usize, space: &Space) -> Result<()> {
         match (self, space) {
             (Actions::Discrete(a), Space::Discrete { n: k }) => {
