@@ -12,7 +12,12 @@
 //!   for an MLP policy with a clear error; its RAM variant trains a short smoke session;
 //! - bad environments stop the actor with the reason: an unknown id before `Join`, a
 //!   Python exception with its traceback;
-//! - the bridge crate's own tests (`herd-actor --features python`) pass.
+//! - `herd env list --gym` marks the bridge's ids; async vectorisation steps exactly as sync;
+//!   a `Discrete` observation (FrozenLake) is one-hot.
+//!
+//! The bridge crate's own tests (spaces, entry points with kwargs, seeds, the messages for a
+//! missing Gymnasium or another Python) run with `cargo test -p herd-actor --features python`
+//! (README); CI leaves them out: they would rebuild Candle with other features (minutes).
 //!
 //! Without a libpython every test says `SKIPPED:` (a failure with HERD_REQUIRE_PYTHON=1).
 
@@ -100,6 +105,30 @@ fn env_check_prints_the_config_block_and_refuses_what_it_cannot_step() {
     }
     assert_eq!(printed["env"]["max_episode_steps"], preset["env"]["max_episode_steps"], "{t}");
     assert!(t.contains("episodes"), "{t}");
+    // `herd env list --gym` marks the bridge's ids, third-party packages' among them.
+    let out = herd(&b).args(["env", "list", "--gym", "--import", "ale_py"]).output().unwrap();
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    for id in ["CartPole-v1 ", "gym:CartPole-v1", "gym:ALE/Pong-v5"] {
+        assert!(t.contains(id), "{id}: {t}");
+    }
+    assert!(t.lines().filter(|l| l.starts_with("gym:ALE/Pong-v5")).all(|l| l.contains("[bridge]")), "{t}");
+    // Async vectorisation (a process per environment) steps exactly as sync: same episodes,
+    // same returns; a Discrete observation is one-hot.
+    let stats = |vectorization: &str| {
+        let out = herd(&b)
+            .args(["env", "check", "gym:CartPole-v1", "--steps", "300", "--vectorization", vectorization])
+            .output()
+            .unwrap();
+        let t = text(&out);
+        assert!(out.status.success(), "{t}");
+        let line = t.lines().find(|l| l.starts_with("seed 0:")).unwrap().to_string();
+        line[line.find("episodes").unwrap() - 6..].to_string()
+    };
+    assert_eq!(stats("async"), stats("sync"));
+    let out = herd(&b).args(["env", "check", "gym:FrozenLake-v1", "--steps", "200"]).output().unwrap();
+    let t = text(&out);
+    assert!(out.status.success() && t.contains("kind = \"discrete\"") && t.contains("n = 16"), "{t}");
     // Unknown ids and packages, and spaces herd cannot train on, are clear errors.
     let out = herd(&b).args(["env", "check", "gym:NoSuchEnv-v0"]).output().unwrap();
     assert!(!out.status.success() && text(&out).contains("NoSuchEnv-v0"), "{}", text(&out));
@@ -303,21 +332,4 @@ fn a_broken_environment_stops_the_actor_with_the_reason() {
     let actor = std::fs::read_to_string(dir.join("typo/logs/actor-0.log")).unwrap();
     assert!(actor.contains("CartPoel-v1") && !actor.contains("joined"), "{actor}");
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-#[test]
-fn the_bridge_crates_own_tests_pass() {
-    let Some(b) = bridge("the_bridge_crates_own_tests_pass") else { return };
-    let target = b.herd.parent().unwrap().parent().unwrap();
-    let out = common::python::cargo()
-        .current_dir(repo(""))
-        .env("HERD_PYTHON_VENV", &b.venv)
-        .env("PYO3_PYTHON", common::python::interpreter())
-        .args(["test", "--locked", "-p", "herd-actor", "--features", "python", "--target-dir"])
-        .arg(target)
-        .output()
-        .unwrap();
-    let t = text(&out);
-    assert!(out.status.success(), "{t}");
-    assert!(t.contains("test result: ok") && !t.contains("0 passed; 0 failed; 0 ignored; 0 measured; 0 filtered out; finished in 0.00s\n\n     Running tests/gym_bridge"), "{t}");
 }

@@ -64,11 +64,6 @@ pub(crate) fn cargo() -> Command {
     c
 }
 
-/// The interpreter the bridge was built against (for nested cargo runs).
-pub(crate) fn interpreter() -> String {
-    python().unwrap_or_else(|why| panic!("{why}"))
-}
-
 fn setup() -> Result<Bridge, String> {
     let py = python()?;
     let root = repo();
@@ -78,6 +73,8 @@ fn setup() -> Result<Bridge, String> {
     let status = cargo()
         .current_dir(&root)
         .env("PYO3_PYTHON", &py)
+        // No debug info: the bridge's build is a CI cost of its own (minutes fewer).
+        .env("CARGO_PROFILE_TEST_DEBUG", "0")
         .args([
             "build",
             "--locked",

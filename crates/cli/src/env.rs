@@ -18,6 +18,12 @@ pub(crate) enum EnvCommand {
         /// One JSON object per environment.
         #[arg(long)]
         json: bool,
+        /// Also every id Gymnasium has registered (the bridge's ids; needs `--features python`).
+        #[arg(long)]
+        gym: bool,
+        /// With --gym: Python modules to import first, which register their environments.
+        #[arg(long = "import")]
+        imports: Vec<String>,
     },
     /// Step an environment with random actions; `--against gym` compares it with Gymnasium.
     Check(CheckArgs),
@@ -46,6 +52,9 @@ pub(crate) struct CheckArgs {
     /// `gym:` ids: keyword arguments of gymnasium.make, as a JSON object.
     #[arg(long)]
     pub kwargs: Option<String>,
+    /// `gym:` ids: `sync` (SyncVectorEnv) or `async` (AsyncVectorEnv, a process per env).
+    #[arg(long, default_value = "sync", value_parser = ["sync", "async"])]
+    pub vectorization: String,
     /// Python virtual environment for `gym:` ids (default: $VIRTUAL_ENV).
     #[arg(long, env = "VIRTUAL_ENV")]
     pub python_venv: Option<PathBuf>,
@@ -54,8 +63,11 @@ pub(crate) struct CheckArgs {
 /// Runs `herd env …`; `Ok(false)` when a check found a difference.
 pub(crate) fn env_main(cmd: EnvCommand) -> Result<bool> {
     match cmd {
-        EnvCommand::List { json } => {
+        EnvCommand::List { json, gym, imports } => {
             list(json)?;
+            if gym {
+                list_gym(json, imports)?;
+            }
             Ok(true)
         }
         EnvCommand::Check(a) => check(&a),
@@ -99,6 +111,29 @@ fn list(json: bool) -> Result<()> {
     Ok(())
 }
 
+/// The bridge's ids, marked `[bridge]` (their spaces: `herd env check gym:<id>`).
+#[cfg(feature = "python")]
+fn list_gym(json: bool, imports: Vec<String>) -> Result<()> {
+    let provider = herd_actor::python::GymProvider::new(herd_actor::python::GymOptions {
+        imports,
+        venv: std::env::var_os("VIRTUAL_ENV").map(Into::into),
+        ..Default::default()
+    });
+    for id in provider.registered_ids()? {
+        if json {
+            println!("{}", serde_json::json!({ "id": format!("gym:{id}"), "bridge": true }));
+        } else {
+            println!("gym:{id:<34} [bridge]");
+        }
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "python"))]
+fn list_gym(_json: bool, _imports: Vec<String>) -> Result<()> {
+    bail!("--gym needs the Python bridge: build herd with `--features python`")
+}
+
 fn registry(a: &CheckArgs) -> Result<EnvRegistry> {
     #[cfg_attr(not(feature = "python"), allow(unused_mut))]
     let mut registry = EnvRegistry::builtin();
@@ -115,7 +150,11 @@ fn gym_options(a: &CheckArgs) -> herd_actor::python::GymOptions {
         imports: a.imports.clone(),
         kwargs_json: a.kwargs.clone(),
         venv: a.python_venv.clone(),
-        ..Default::default()
+        vectorization: if a.vectorization == "async" {
+            herd_actor::python::Vectorization::Async
+        } else {
+            herd_actor::python::Vectorization::Sync
+        },
     }
 }
 

@@ -124,6 +124,14 @@ def describe(spec, kwargs_json, imports):
         env.close()
 
 
+def registered_ids(imports):
+    """Every id Gymnasium has registered once `imports` are imported, sorted."""
+    import gymnasium
+
+    import_modules(imports)
+    return sorted(gymnasium.registry.keys())
+
+
 def format_exception(e):
     return "".join(traceback.format_exception(e))
 

@@ -33,6 +33,21 @@ impl GymProvider {
         &self.opts
     }
 
+    /// Every id Gymnasium has registered once [`GymOptions::imports`] are imported (without
+    /// the `gym:` prefix), for `herd env list --gym`.
+    pub fn registered_ids(&self) -> Result<Vec<String>> {
+        let interp = interpreter("gym:", self.opts.venv.as_deref())?;
+        Python::attach(|py| {
+            interp
+                .helper
+                .bind(py)
+                .getattr("registered_ids")
+                .and_then(|f| f.call1((self.opts.imports.clone(),)))
+                .and_then(|ids| ids.extract::<Vec<String>>())
+                .map_err(|e| env_failed(py, "gym:", "listing Gymnasium's registry", &e))
+        })
+    }
+
     fn spec<'a>(&self, id: &'a str) -> Result<&'a str> {
         id.strip_prefix(PREFIX).filter(|s| !s.is_empty()).ok_or_else(|| HerdError::UnknownEnv {
             id: id.to_string(),

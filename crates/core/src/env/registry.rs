@@ -6,23 +6,19 @@
 //! a factory `Fn(seed) -> impl Env`, then hands the registry to `herd_actor::run`:
 //!
 //! ```
-//! use herd_core::env::{EnvInfo, EnvRegistry};
+//! use herd_core::env::{CartPole, EnvInfo, EnvRegistry};
 //! use herd_core::Space;
-//! use herd_core::env::CartPole;
 //!
 //! let mut registry = EnvRegistry::builtin();
-//! registry
-//!     .register(
-//!         EnvInfo {
-//!             id: "MyCartPole-v0".into(),
-//!             observation_space: Space::uniform_box(f32::NEG_INFINITY, f32::INFINITY, 4),
-//!             action_space: Space::Discrete { n: 2 },
-//!             max_episode_steps: Some(200),
-//!             solve_threshold: Some(195.0),
-//!         },
-//!         CartPole::new,
-//!     )
-//!     .unwrap();
+//! let info = EnvInfo {
+//!     id: "MyCartPole-v0".into(),
+//!     action_space: Space::Discrete { n: 2 },
+//!     max_episode_steps: Some(200),
+//!     solve_threshold: Some(195.0),
+//!     // The same observation box as the built-in's.
+//!     ..EnvInfo::builtin("CartPole-v1").unwrap()
+//! };
+//! registry.register(info, CartPole::new).unwrap();
 //! assert!(registry.get("MyCartPole-v0").is_some());
 //! ```
 //!
