@@ -66,6 +66,12 @@ impl pb::learner_server::Learner for LearnerService {
                         }
                         break;
                     }
+                    Err(status) if svc.shared.budget_reached.load(Ordering::Acquire) => {
+                        // Told the run is over, an actor drops its stream (a reset, not a
+                        // clean close): that is a departure, not a failure to count.
+                        tracing::debug!(actor = ?actor_of_stream, %status, "actor left after the run finished");
+                        break;
+                    }
                     Err(status) => {
                         let reason = if status.code() == tonic::Code::OutOfRange {
                             "oversized"
