@@ -52,7 +52,12 @@ fn python() -> Result<String, String> {
 /// for the test itself (`CARGO_PKG_*`, `CARGO_MANIFEST_DIR`, …): build scripts that watch
 /// such variables would otherwise rebuild their crates on every nested run.
 pub(crate) fn cargo() -> Command {
-    let mut c = Command::new(env!("CARGO"));
+    without_cargo_env(Command::new(env!("CARGO")))
+}
+
+/// `c` without the `CARGO_*` variables cargo set for this test (see [`cargo`]); for a
+/// command that runs cargo itself (maturin).
+pub(crate) fn without_cargo_env(mut c: Command) -> Command {
     for (key, _) in std::env::vars_os() {
         if let Some(k) = key.to_str()
             && k.starts_with("CARGO_")
@@ -64,22 +69,32 @@ pub(crate) fn cargo() -> Command {
     c
 }
 
+/// The workspace's target directory.
+fn target_dir() -> PathBuf {
+    let root = repo();
+    let target = std::env::var("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|_| root.join("target"));
+    if target.is_absolute() { target } else { root.join(target) }
+}
+
+/// Where the bridge's `herd` and the package's wheel are built, with the `python` profile (the
+/// test profile's optimisation without debug information), so that each reuses what the other
+/// built.
+fn python_target() -> PathBuf {
+    target_dir().join("python-bridge")
+}
+
 fn setup() -> Result<Bridge, String> {
     let py = python()?;
     let root = repo();
-    let target = std::env::var("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|_| root.join("target"));
-    let target = if target.is_absolute() { target } else { root.join(target) };
-    let bridge_target = target.join("python-bridge");
+    let bridge_target = python_target();
     let status = cargo()
         .current_dir(&root)
         .env("PYO3_PYTHON", &py)
-        // No debug info: the bridge's build is a CI cost of its own (minutes fewer).
-        .env("CARGO_PROFILE_TEST_DEBUG", "0")
         .args([
             "build",
             "--locked",
             "--profile",
-            "test",
+            "python",
             "-p",
             "herd-cli",
             "--features",
@@ -90,8 +105,16 @@ fn setup() -> Result<Bridge, String> {
         .status()
         .expect("running cargo");
     assert!(status.success(), "building herd with --features python failed ({status})");
-    let herd = bridge_target.join("debug/herd");
-    let venv = match std::env::var_os("HERD_PYTHON_VENV") {
+    let herd = bridge_target.join("python/herd");
+    Ok(Bridge { herd, venv: venv(&py) })
+}
+
+/// `HERD_PYTHON_VENV`, or a venv of `python/requirements.txt` made (once per change of that
+/// file) under the target directory.
+fn venv(py: &str) -> PathBuf {
+    let root = repo();
+    let target = target_dir();
+    match std::env::var_os("HERD_PYTHON_VENV") {
         Some(v) => PathBuf::from(v),
         None => {
             let v = target.join("python-venv");
@@ -110,8 +133,58 @@ fn setup() -> Result<Bridge, String> {
             }
             v
         }
-    };
-    Ok(Bridge { herd, venv })
+    }
+}
+
+/// The `herd` Python package's wheel, built by maturin (from the venv) into the Python target
+/// directory and installed into the venv; returns the venv. `Err(why)` where no CPython is
+/// found (the caller decides whether that skips or fails).
+fn setup_package() -> Result<PathBuf, String> {
+    let py = python()?;
+    let root = repo();
+    let venv = venv(&py);
+    let wheels = python_target().join("wheels");
+    let _ = std::fs::remove_dir_all(&wheels);
+    let status = without_cargo_env(Command::new(venv.join("bin/maturin")))
+        .current_dir(&root)
+        .env("CARGO", env!("CARGO"))
+        .env("CARGO_TARGET_DIR", python_target())
+        .args(["build", "--locked", "--profile", "python", "-m", "crates/py/Cargo.toml", "--interpreter"])
+        .arg(venv.join("bin/python"))
+        .arg("--out")
+        .arg(&wheels)
+        .status()
+        .expect("running maturin");
+    assert!(status.success(), "maturin build of crates/py failed ({status})");
+    let wheel = std::fs::read_dir(&wheels)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.extension().is_some_and(|x| x == "whl"))
+        .expect("maturin wrote a wheel");
+    let status = Command::new(venv.join("bin/pip"))
+        .args(["install", "--quiet", "--force-reinstall", "--no-deps"])
+        .arg(&wheel)
+        .status()
+        .expect("running pip");
+    assert!(status.success(), "pip install {} failed", wheel.display());
+    Ok(venv)
+}
+
+/// The venv with the `herd` package installed, or `None` (after printing `SKIPPED:`) where no
+/// suitable CPython exists and `HERD_REQUIRE_PYTHON` is not `1`.
+#[allow(dead_code)]
+pub(crate) fn package(test: &str) -> Option<PathBuf> {
+    static SETUP: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    match SETUP.get_or_init(setup_package) {
+        Ok(v) => Some(v.clone()),
+        Err(why) if std::env::var("HERD_REQUIRE_PYTHON").as_deref() == Ok("1") => {
+            panic!("HERD_REQUIRE_PYTHON=1 but {why}")
+        }
+        Err(why) => {
+            eprintln!("SKIPPED: {test}: {why}");
+            None
+        }
+    }
 }
 
 /// The bridge, or `None` (after printing `SKIPPED:`) where no libpython exists.

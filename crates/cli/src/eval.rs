@@ -5,12 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
-use herd_core::Env;
-use herd_core::env::vec_env::{Actions, VecEnv};
-use herd_core::policy::{ActBatch, Behaviour, Exploration};
+use herd_core::evaluate::evaluate;
+use herd_core::policy::Behaviour;
 use herd_learner::config::TrainConfig;
 use herd_learner::trainer::checkpoint;
-use rand::SeedableRng;
 
 /// `herd eval`'s arguments.
 #[derive(Debug, Args)]
@@ -52,32 +50,4 @@ pub(crate) fn eval_main(args: EvalArgs) -> Result<(f64, f64)> {
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
     println!("{env_id}: {mean:.2} ± {std:.2} over {} episodes ({})", returns.len(), policy_file.display());
     Ok((mean, std))
-}
-
-/// Returns of `episodes` deterministic episodes (one environment per episode, stepped together).
-pub(crate) fn evaluate(policy: &Behaviour, env_id: &str, episodes: usize, seed: u64) -> Result<Vec<f64>> {
-    let mut venv = VecEnv::make(env_id, episodes.max(1), seed, 1)?;
-    if venv.obs_dim() != policy.obs_dim() {
-        bail!("the policy expects {} observation values, {env_id} has {}", policy.obs_dim(), venv.obs_dim());
-    }
-    let continuous = venv.action_space().is_continuous();
-    let mut done = vec![None; episodes.max(1)];
-    let mut act = ActBatch::default();
-    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
-    let limit = herd_core::make(env_id, 0)?.max_episode_steps().unwrap_or(10_000) as usize + 1;
-    for _ in 0..limit {
-        policy.act(venv.obs(), &Exploration::Greedy, &mut rng, &mut act)?;
-        if continuous {
-            venv.step(Actions::Continuous(&act.continuous))?;
-        } else {
-            venv.step(Actions::Discrete(&act.discrete))?;
-        }
-        for e in venv.completed_episodes() {
-            done[e.env].get_or_insert(e.episode_return);
-        }
-        if done.iter().all(Option::is_some) {
-            break;
-        }
-    }
-    Ok(done.into_iter().flatten().collect())
 }

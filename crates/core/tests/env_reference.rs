@@ -2,9 +2,10 @@
 //!
 //! The expected values are `env_trajectories.json` from `../shared/reference/` (its README,
 //! section 4, gives the conventions kept here):
-//! - `seeded` cases ran through `gym.make(id)`. Gymnasium's reset generator (PCG64) is not
-//!   herd's, so each case starts from the stored `reset_state` instead, after a `reset`, and the
-//!   stored `reset_obs` must then be what the environment observes.
+//! - `seeded` cases ran through `gym.make(id)`. herd's default reset generator is not
+//!   Gymnasium's (PCG64), so each case starts from the stored `reset_state` instead, after a
+//!   `reset`, and the stored `reset_obs` must then be what the environment observes; and the
+//!   same environment made with `Seeding::Gymnasium` must reset to `reset_state` by itself.
 //! - `from_state` cases call `reset(seed=0)` and then set `env.unwrapped.state` to `state` with
 //!   dtype `state_dtype_set` (float32 for MountainCarContinuous, whose arithmetic depends on it).
 //! - `continue_after_terminated` steps `env.unwrapped` (here `GymEnv::inner_mut`) past the end.
@@ -28,7 +29,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::collections::BTreeMap;
 
-use herd_core::env::{Action, ClassicEnv, Env, MountainCarContinuous, Pendulum, make};
+use herd_core::env::{Action, ClassicEnv, Env, MountainCarContinuous, Pendulum, Seeding, make, make_seeded};
 use herd_core::{HerdError, Space};
 use serde_json::Value;
 
@@ -195,6 +196,12 @@ fn seeded_case(id: &str, case: &Value, ctx: &str) -> Deviations {
     let seed = field(case, "seed", ctx).as_u64().unwrap_or_else(|| panic!("{ctx}: bad seed"));
     env.reset(Some(seed));
     let reset_state = common::f64s(field(case, "reset_state", ctx));
+    // With Gymnasium's seeding (NumPy's PCG64 through SeedSequence) the seeded reset itself
+    // is Gymnasium's, bit for bit.
+    let mut gym_seeded = make_seeded(id, 0, Seeding::Gymnasium).unwrap_or_else(|e| panic!("{ctx}: {e}"));
+    gym_seeded.reset(Some(seed));
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&gym_seeded.state()), bits(&reset_state), "{ctx}: Gymnasium-seeded reset state");
     env.set_state(&reset_state).unwrap_or_else(|e| panic!("{ctx}: {e}"));
     let mut dev = Deviations::default();
     dev.obs(&format!("{ctx} reset"), &observe(&env), &common::f64s(field(case, "reset_obs", ctx)));

@@ -116,3 +116,57 @@ fn bad_actions_are_errors_and_leave_the_batch_untouched() {
     let e = VecEnv::make("CartPole-v0", 2, 0, 1).unwrap_err().to_string();
     assert!(e.contains("CartPole-v0") && e.contains("CartPole-v1"), "{e}");
 }
+
+/// Next-step autoreset (Gymnasium 1.x's default) plays the same episodes as same-step: the
+/// step that ends an episode shows its last observation (same-step's `final_obs`); the next
+/// step is the reset (reward 0, neither flag, its action ignored) and shows what same-step
+/// showed at the end. A snapshot taken with the reset pending keeps it.
+#[test]
+fn next_step_autoreset_plays_the_same_episodes_one_step_later() {
+    use herd_core::env::vec_env::AutoReset;
+    for id in ["CartPole-v1", "MountainCar-v0"] {
+        let mut same = VecEnv::make(id, 1, 9, 1).unwrap();
+        let mut next = VecEnv::make(id, 1, 9, 1).unwrap();
+        next.set_autoreset(AutoReset::NextStep);
+        assert_eq!(next.autoreset(), AutoReset::NextStep);
+        let k = next.action_space().discrete_n().unwrap() as i64;
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
+        let (mut ends, mut reset_obs) = (0, Vec::new());
+        for _ in 0..3000 {
+            let a = random_actions(&mut rng, 1, k);
+            if next.terminated()[0] || next.truncated()[0] {
+                // The pending reset survives a snapshot and a restore.
+                let snap = next.snapshot();
+                assert_eq!(snap.pending_reset, vec![true]);
+                let mut copy = VecEnv::make(id, 1, 0, 1).unwrap();
+                copy.set_autoreset(AutoReset::NextStep);
+                copy.restore(snap).unwrap();
+                copy.step(Actions::Discrete(&[0])).unwrap();
+                next.step(Actions::Discrete(&[1 - a[0].min(1)])).unwrap();
+                for v in [&copy, &next] {
+                    assert_eq!(v.obs(), &reset_obs[..], "{id}: the reset step shows the new episode's start");
+                    assert_eq!((v.rewards()[0], v.terminated()[0], v.truncated()[0]), (0.0, false, false));
+                }
+            }
+            same.step(Actions::Discrete(&a)).unwrap();
+            next.step(Actions::Discrete(&a)).unwrap();
+            assert_eq!(next.rewards(), same.rewards());
+            assert_eq!((next.terminated(), next.truncated()), (same.terminated(), same.truncated()));
+            assert_eq!(
+                next.completed_episodes().iter().map(|e| (e.episode_return, e.length)).collect::<Vec<_>>(),
+                same.completed_episodes().iter().map(|e| (e.episode_return, e.length)).collect::<Vec<_>>()
+            );
+            if same.terminated()[0] || same.truncated()[0] {
+                ends += 1;
+                assert_eq!(next.obs(), same.final_obs(0).unwrap(), "{id}: the last observation");
+                reset_obs = same.obs().to_vec();
+            } else {
+                assert_eq!(next.obs(), same.obs());
+            }
+        }
+        assert!(ends >= 10, "{id}: only {ends} episodes ended");
+        // Back to same-step: a pending reset is done at once.
+        next.set_autoreset(AutoReset::SameStep);
+        assert_eq!(next.obs(), same.obs());
+    }
+}

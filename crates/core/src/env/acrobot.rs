@@ -30,8 +30,7 @@
 //! `x*x`, so [`npy_square`] calls `pow` too (the Acrobot vectors match either way; Pendulum's
 //! tell the two apart and confirm `pow`).
 
-use crate::rng::HerdRng;
-use rand::{Rng, SeedableRng};
+use crate::env::seeding::{EnvRng, Seeding};
 use std::f64::consts::PI;
 
 use super::{Action, Env, StepOutcome, check_state_len, discrete_action};
@@ -74,14 +73,14 @@ fn npy_square(x: f64) -> f64 {
 pub struct Acrobot {
     /// `[theta1, theta2, dtheta1, dtheta2]`, float64 (float32-exact right after a reset).
     state: [f64; 4],
-    rng: HerdRng,
+    pub(crate) rng: EnvRng,
 }
 
 impl Acrobot {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self { state: [0.0; 4], rng: HerdRng::seed_from_u64(seed) };
+        let mut env = Self { state: [0.0; 4], rng: EnvRng::new(Seeding::Herd, seed) };
         env.draw_initial_state();
         env
     }
@@ -89,7 +88,7 @@ impl Acrobot {
     fn draw_initial_state(&mut self) {
         for s in &mut self.state {
             // Gymnasium stores the reset state as float32.
-            *s = f64::from(self.rng.random_range(-RESET_BOUND..RESET_BOUND) as f32);
+            *s = f64::from(self.rng.uniform(-RESET_BOUND, RESET_BOUND) as f32);
         }
     }
 
@@ -184,7 +183,7 @@ impl Env for Acrobot {
 
     fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
         if let Some(seed) = seed {
-            self.rng = HerdRng::seed_from_u64(seed);
+            self.rng.reseed(seed);
         }
         self.draw_initial_state();
         self.observe_into(obs);

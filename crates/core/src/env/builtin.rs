@@ -2,6 +2,7 @@
 //! ([`BUILTINS`]), and [`make`], herd's `gym.make` for them. [`super::EnvRegistry::builtin`]
 //! registers every one of them.
 
+use super::seeding::{EnvRng, Seeding};
 use super::{
     Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome, TimeLimit,
 };
@@ -80,6 +81,23 @@ macro_rules! delegate {
             ClassicEnv::Pendulum($e) => $body,
         }
     };
+}
+
+/// [`make`] with the resets drawn from `seeding`'s generator: with [`Seeding::Gymnasium`],
+/// `reset(Some(s))` gives the state of `gym.make(id).reset(seed=s)` and the autoresets after it
+/// Gymnasium's too.
+pub fn make_seeded(id: &str, seed: u64, seeding: Seeding) -> Result<GymEnv> {
+    let mut env = make(id, seed)?;
+    env.inner_mut().set_seeding(seeding, seed);
+    Ok(env)
+}
+
+impl ClassicEnv {
+    /// Draws the resets from a generator of kind `seeding` seeded with `seed` from now on (a
+    /// later `reset(Some(s))` reseeds it, keeping the kind).
+    pub fn set_seeding(&mut self, seeding: Seeding, seed: u64) {
+        delegate!(self, e => e.rng = EnvRng::new(seeding, seed))
+    }
 }
 
 impl Env for ClassicEnv {

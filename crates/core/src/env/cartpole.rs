@@ -18,8 +18,7 @@
 //! rounded product, so `m_pole * (c * c)`, not `m_pole * c * c`): on long open-loop replays a
 //! reordered expression drifts visibly (the reference README measured 0.34 after 500 steps).
 
-use crate::rng::HerdRng;
-use rand::{Rng, SeedableRng};
+use crate::env::seeding::{EnvRng, Seeding};
 
 use super::{Action, Env, StepOutcome, check_state_len, discrete_action};
 use crate::{Result, Space};
@@ -52,7 +51,7 @@ pub struct CartPole {
     /// Gymnasium's `steps_beyond_terminated`: `None` until a step terminates, then the number
     /// of steps taken after the terminating one. It decides the reward after termination.
     steps_beyond_terminated: Option<u32>,
-    rng: HerdRng,
+    pub(crate) rng: EnvRng,
 }
 
 impl CartPole {
@@ -60,14 +59,14 @@ impl CartPole {
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
         let mut env =
-            Self { state: [0.0; 4], steps_beyond_terminated: None, rng: HerdRng::seed_from_u64(seed) };
+            Self { state: [0.0; 4], steps_beyond_terminated: None, rng: EnvRng::new(Seeding::Herd, seed) };
         env.draw_initial_state();
         env
     }
 
     fn draw_initial_state(&mut self) {
         for s in &mut self.state {
-            *s = self.rng.random_range(-RESET_BOUND..RESET_BOUND);
+            *s = self.rng.uniform(-RESET_BOUND, RESET_BOUND);
         }
         self.steps_beyond_terminated = None;
     }
@@ -99,7 +98,7 @@ impl Env for CartPole {
 
     fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
         if let Some(seed) = seed {
-            self.rng = HerdRng::seed_from_u64(seed);
+            self.rng.reseed(seed);
         }
         self.draw_initial_state();
         self.observe_into(obs);

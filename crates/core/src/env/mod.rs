@@ -18,18 +18,20 @@ mod mountain_car;
 mod mountain_car_continuous;
 mod pendulum;
 mod registry;
+pub mod seeding;
 mod time_limit;
 pub mod vec_env;
 mod vector;
 
 pub use acrobot::Acrobot;
-pub use builtin::{BUILTINS, ClassicEnv, EnvSpec, GymEnv, make, spec};
+pub use builtin::{BUILTINS, ClassicEnv, EnvSpec, GymEnv, make, make_seeded, spec};
 pub use cartpole::CartPole;
 pub use description::{BridgeOptions, EnvDescription, Vectorization};
 pub use mountain_car::MountainCar;
 pub use mountain_car_continuous::MountainCarContinuous;
 pub use pendulum::Pendulum;
 pub use registry::{EnvInfo, EnvProvider, EnvRegistry, VecEnvOptions};
+pub use seeding::{EnvRng, Seeding};
 pub use time_limit::TimeLimit;
 pub use vector::VectorEnv;
 

@@ -15,8 +15,7 @@
 //! only the observation is rounded to float32. Note that the velocity increment is summed first
 //! and then added to v, as Python's `velocity += a + b` does.
 
-use crate::rng::HerdRng;
-use rand::{Rng, SeedableRng};
+use crate::env::seeding::{EnvRng, Seeding};
 
 use super::{Action, Env, StepOutcome, check_state_len, discrete_action};
 use crate::{Result, Space};
@@ -41,20 +40,20 @@ const RESET_HIGH: f64 = -0.4;
 pub struct MountainCar {
     /// `[position, velocity]`, float64.
     state: [f64; 2],
-    rng: HerdRng,
+    pub(crate) rng: EnvRng,
 }
 
 impl MountainCar {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self { state: [0.0; 2], rng: HerdRng::seed_from_u64(seed) };
+        let mut env = Self { state: [0.0; 2], rng: EnvRng::new(Seeding::Herd, seed) };
         env.draw_initial_state();
         env
     }
 
     fn draw_initial_state(&mut self) {
-        self.state = [self.rng.random_range(RESET_LOW..RESET_HIGH), 0.0];
+        self.state = [self.rng.uniform(RESET_LOW, RESET_HIGH), 0.0];
     }
 }
 
@@ -91,7 +90,7 @@ impl Env for MountainCar {
 
     fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
         if let Some(seed) = seed {
-            self.rng = HerdRng::seed_from_u64(seed);
+            self.rng.reseed(seed);
         }
         self.draw_initial_state();
         self.observe_into(obs);

@@ -21,8 +21,7 @@
 //! so that every operation rounds where Gymnasium's does. The reward is plain float64
 //! (`math.pow` converts the action to a Python float; its square is exact).
 
-use crate::rng::HerdRng;
-use rand::{Rng, SeedableRng};
+use crate::env::seeding::{EnvRng, Seeding};
 
 use super::{Action, Env, StepOutcome, check_state_len, scalar_continuous_action};
 use crate::{Result, Space};
@@ -146,14 +145,14 @@ pub struct MountainCarContinuous {
     /// [`MountainCarContinuous::set_state_f32`]) rather than float64 (after a reset or
     /// [`Env::set_state`]). It decides the precision of the next step's arithmetic.
     state_is_f32: bool,
-    rng: HerdRng,
+    pub(crate) rng: EnvRng,
 }
 
 impl MountainCarContinuous {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self { state: [0.0; 2], state_is_f32: false, rng: HerdRng::seed_from_u64(seed) };
+        let mut env = Self { state: [0.0; 2], state_is_f32: false, rng: EnvRng::new(Seeding::Herd, seed) };
         env.draw_initial_state();
         env
     }
@@ -175,7 +174,7 @@ impl MountainCarContinuous {
     }
 
     fn draw_initial_state(&mut self) {
-        self.state = [self.rng.random_range(RESET_LOW..RESET_HIGH), 0.0];
+        self.state = [self.rng.uniform(RESET_LOW, RESET_HIGH), 0.0];
         self.state_is_f32 = false;
     }
 
@@ -208,7 +207,7 @@ impl Env for MountainCarContinuous {
 
     fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
         if let Some(seed) = seed {
-            self.rng = HerdRng::seed_from_u64(seed);
+            self.rng.reseed(seed);
         }
         self.draw_initial_state();
         self.observe_into(obs);

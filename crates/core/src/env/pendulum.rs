@@ -22,8 +22,7 @@
 //! correctly rounded `u·u`; likewise the float64 squares are libm `pow`. A pure float64 port is
 //! up to 7.5e-6 away from Gymnasium over 200 steps (reference README).
 
-use crate::rng::HerdRng;
-use rand::{Rng, SeedableRng};
+use crate::env::seeding::{EnvRng, Seeding};
 use std::f64::consts::PI;
 
 use super::{Action, Env, StepOutcome, check_state_len, scalar_continuous_action};
@@ -77,21 +76,20 @@ fn angle_normalize(x: f64) -> f64 {
 pub struct Pendulum {
     /// `[theta, theta_dot]`, float64; θ is not wrapped.
     state: [f64; 2],
-    rng: HerdRng,
+    pub(crate) rng: EnvRng,
 }
 
 impl Pendulum {
     /// A new environment whose generator is seeded with `seed`. It starts in a state drawn as
     /// `reset(Some(seed))` would draw it, so it can be stepped at once.
     pub fn new(seed: u64) -> Self {
-        let mut env = Self { state: [0.0; 2], rng: HerdRng::seed_from_u64(seed) };
+        let mut env = Self { state: [0.0; 2], rng: EnvRng::new(Seeding::Herd, seed) };
         env.draw_initial_state();
         env
     }
 
     fn draw_initial_state(&mut self) {
-        self.state =
-            [self.rng.random_range(-DEFAULT_X..DEFAULT_X), self.rng.random_range(-DEFAULT_Y..DEFAULT_Y)];
+        self.state = [self.rng.uniform(-DEFAULT_X, DEFAULT_X), self.rng.uniform(-DEFAULT_Y, DEFAULT_Y)];
     }
 }
 
@@ -115,7 +113,7 @@ impl Env for Pendulum {
 
     fn reset_into(&mut self, seed: Option<u64>, obs: &mut [f32]) {
         if let Some(seed) = seed {
-            self.rng = HerdRng::seed_from_u64(seed);
+            self.rng.reseed(seed);
         }
         self.draw_initial_state();
         self.observe_into(obs);

@@ -2,11 +2,14 @@
 //!
 //! Observations of all environments live in one contiguous `[N × obs_dim]` f32 buffer (the
 //! layout a batched policy forward pass wants), next to `[N]` buffers of rewards, `terminated`
-//! and `truncated`. Environments reset themselves when an episode ends (Gymnasium's
-//! "same-step" autoreset, as in Stable-Baselines3): after `step`, `obs()` holds the first
-//! observation of the new episode, and `final_obs(i)` the last observation of the one that just
-//! ended, so a truncated episode can be bootstrapped from it. Completed episodes' returns and
-//! lengths are collected per step.
+//! and `truncated`. Environments reset themselves when an episode ends. By default this is
+//! Gymnasium's "same-step" autoreset, as in Stable-Baselines3 and herd's actor: after `step`,
+//! `obs()` holds the first observation of the new episode, and `final_obs(i)` the last
+//! observation of the one that just ended, so a truncated episode can be bootstrapped from it.
+//! [`AutoReset::NextStep`] is Gymnasium 1.x's default instead: `obs()` holds the last
+//! observation, and the next `step` resets that environment (ignoring its action) and reports
+//! reward 0 with neither flag set. Both modes reset from the environment's own random stream,
+//! so the episodes are the same. Completed episodes' returns and lengths are collected per step.
 //!
 //! Environment `i` is seeded with `seed + i` on the first reset (Gymnasium's vector-env
 //! convention) and then owns its own random stream, so trajectories do not depend on the thread
@@ -18,7 +21,7 @@
 //! returns, the current observations), so a deterministic run can resume exactly.
 
 use crate::env::fork_join::ForkJoin;
-use crate::env::{Action, Env, GymEnv, make};
+use crate::env::{Action, Env, GymEnv, Seeding, make_seeded};
 use crate::{HerdError, Result, Space};
 
 /// Fewer environments than this per thread are all stepped on the calling thread: below it,
@@ -36,6 +39,20 @@ pub struct VecEnvSnapshot<E> {
     pub ep_len: Vec<u32>,
     /// The current observations, `[N × obs_dim]`.
     pub obs: Vec<f32>,
+    /// [`AutoReset::NextStep`]: the environments whose next step is a reset (empty otherwise,
+    /// and then not written, so same-step snapshots keep their format).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pending_reset: Vec<bool>,
+}
+
+/// When an environment whose episode ended is reset (Gymnasium's `AutoresetMode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AutoReset {
+    /// In the step that ends the episode; its last observation goes to `final_obs`.
+    #[default]
+    SameStep,
+    /// In the environment's next step, whose action is ignored.
+    NextStep,
 }
 
 /// One batch of actions for all N environments.
@@ -104,6 +121,8 @@ struct Slot<E> {
     /// Return and length of the episode that ended on the last step (valid where done).
     last_return: f64,
     last_len: u32,
+    /// [`AutoReset::NextStep`]: the next step resets this environment.
+    pending_reset: bool,
 }
 
 /// The per-chunk view that one worker steps: the same ranges of every buffer.
@@ -131,13 +150,23 @@ pub struct VecEnv<E: Env = GymEnv> {
     completed: Vec<EpisodeRecord>,
     /// Workers for `threads > 1` (the calling thread steps the first chunk itself).
     pool: Option<ForkJoin>,
+    autoreset: AutoReset,
 }
 
 impl VecEnv<GymEnv> {
     /// `n` copies of the registered environment `id`, seeded `seed, seed + 1, …`, stepped on
     /// `threads` threads, and reset.
     pub fn make(id: &str, n: usize, seed: u64, threads: usize) -> Result<Self> {
-        let envs = (0..n).map(|i| make(id, seed.wrapping_add(i as u64))).collect::<Result<Vec<_>>>()?;
+        Self::make_seeded(id, n, seed, threads, Seeding::Herd)
+    }
+
+    /// [`VecEnv::make`] with the resets drawn from `seeding`'s generator
+    /// ([`Seeding::Gymnasium`]: environment `i` resets exactly as Gymnasium's environment `i` of a
+    /// vector env reset with `seed`, which seeds it `seed + i`).
+    pub fn make_seeded(id: &str, n: usize, seed: u64, threads: usize, seeding: Seeding) -> Result<Self> {
+        let envs = (0..n)
+            .map(|i| make_seeded(id, seed.wrapping_add(i as u64), seeding))
+            .collect::<Result<Vec<_>>>()?;
         Self::new(envs, seed, threads)
     }
 }
@@ -182,7 +211,14 @@ impl<E: Env> VecEnv<E> {
         let mut venv = Self {
             slots: envs
                 .into_iter()
-                .map(|env| Slot { env, ep_return: 0.0, ep_len: 0, last_return: 0.0, last_len: 0 })
+                .map(|env| Slot {
+                    env,
+                    ep_return: 0.0,
+                    ep_len: 0,
+                    last_return: 0.0,
+                    last_len: 0,
+                    pending_reset: false,
+                })
                 .collect(),
             obs_dim,
             action_space,
@@ -194,6 +230,7 @@ impl<E: Env> VecEnv<E> {
             truncated: vec![false; n],
             completed: Vec::with_capacity(n),
             pool,
+            autoreset: AutoReset::SameStep,
         };
         venv.reset(seed);
         Ok(venv)
@@ -209,7 +246,31 @@ impl<E: Env> VecEnv<E> {
             ep_return: self.slots.iter().map(|s| s.ep_return).collect(),
             ep_len: self.slots.iter().map(|s| s.ep_len).collect(),
             obs: self.obs.clone(),
+            pending_reset: match self.autoreset {
+                AutoReset::SameStep => Vec::new(),
+                AutoReset::NextStep => self.slots.iter().map(|s| s.pending_reset).collect(),
+            },
         }
+    }
+
+    /// Chooses when ended episodes are reset (from the next step on; default
+    /// [`AutoReset::SameStep`]). Leaving `NextStep` resets at once any environment that was
+    /// waiting for its reset.
+    pub fn set_autoreset(&mut self, mode: AutoReset) {
+        if mode == AutoReset::SameStep {
+            let d = self.obs_dim;
+            for (slot, obs) in self.slots.iter_mut().zip(self.obs.chunks_exact_mut(d)) {
+                if std::mem::take(&mut slot.pending_reset) {
+                    slot.env.reset_into(None, obs);
+                }
+            }
+        }
+        self.autoreset = mode;
+    }
+
+    /// When ended episodes are reset.
+    pub fn autoreset(&self) -> AutoReset {
+        self.autoreset
     }
 
     /// Puts this VecEnv back into the state of `snap`, which must hold as many environments of
@@ -220,6 +281,7 @@ impl<E: Env> VecEnv<E> {
             || snap.ep_return.len() != n
             || snap.ep_len.len() != n
             || snap.obs.len() != n * self.obs_dim
+            || !(snap.pending_reset.is_empty() || snap.pending_reset.len() == n)
             || snap.envs.iter().any(|e| e.obs_dim() != self.obs_dim || e.action_space() != self.action_space)
         {
             return Err(HerdError::shape(
@@ -227,9 +289,12 @@ impl<E: Env> VecEnv<E> {
                 format!("a snapshot of {} environments does not fit this VecEnv of {n}", snap.envs.len()),
             ));
         }
-        for (((slot, env), r), l) in self.slots.iter_mut().zip(snap.envs).zip(snap.ep_return).zip(snap.ep_len)
+        let pending: Vec<bool> =
+            (0..n).map(|i| snap.pending_reset.get(i).copied().unwrap_or(false)).collect();
+        for ((((slot, env), r), l), p) in
+            self.slots.iter_mut().zip(snap.envs).zip(snap.ep_return).zip(snap.ep_len).zip(pending)
         {
-            *slot = Slot { env, ep_return: r, ep_len: l, last_return: 0.0, last_len: 0 };
+            *slot = Slot { env, ep_return: r, ep_len: l, last_return: 0.0, last_len: 0, pending_reset: p };
         }
         self.obs.copy_from_slice(&snap.obs);
         self.rewards.fill(0.0);
@@ -241,11 +306,22 @@ impl<E: Env> VecEnv<E> {
 
     /// Resets every environment, environment `i` with seed `seed + i`.
     pub fn reset(&mut self, seed: u64) {
+        self.reset_with(Some(seed));
+    }
+
+    /// Resets every environment from its own random stream (Gymnasium's `reset()` without a
+    /// seed), as an autoreset does.
+    pub fn reset_unseeded(&mut self) {
+        self.reset_with(None);
+    }
+
+    fn reset_with(&mut self, seed: Option<u64>) {
         let d = self.obs_dim;
         for (i, (slot, obs)) in self.slots.iter_mut().zip(self.obs.chunks_exact_mut(d)).enumerate() {
-            slot.env.reset_into(Some(seed.wrapping_add(i as u64)), obs);
+            slot.env.reset_into(seed.map(|s| s.wrapping_add(i as u64)), obs);
             slot.ep_return = 0.0;
             slot.ep_len = 0;
+            slot.pending_reset = false;
         }
         self.rewards.fill(0.0);
         self.terminated.fill(false);
@@ -266,6 +342,7 @@ impl<E: Env> VecEnv<E> {
             _ => n,
         };
         let act_dim = self.action_space.flat_dim();
+        let next_step = self.autoreset == AutoReset::NextStep;
         match &self.pool {
             Some(pool) if chunk_envs < n => {
                 let chunk_envs = n.div_ceil(pool.parts());
@@ -284,7 +361,8 @@ impl<E: Env> VecEnv<E> {
                     // SAFETY: parts cover disjoint ranges of environments, and `run` returns
                     // only when every part is done, while `self` stays mutably borrowed.
                     let chunk = unsafe { base.chunk(start, end, d) };
-                    if let Err(e) = step_chunk(chunk, slice_actions(actions, start, act_dim), d, act_dim)
+                    let part_actions = slice_actions(actions, start, act_dim);
+                    if let Err(e) = step_chunk(chunk, part_actions, d, act_dim, next_step)
                         && let Ok(mut slot) = first_error.lock()
                     {
                         slot.get_or_insert(e);
@@ -306,6 +384,7 @@ impl<E: Env> VecEnv<E> {
                 actions,
                 d,
                 act_dim,
+                next_step,
             )?,
         }
         self.completed.clear();
@@ -423,9 +502,15 @@ fn slice_actions(actions: Actions<'_>, start: usize, act_dim: usize) -> Actions<
 }
 
 /// Steps the environments of one chunk (actions may be longer than the chunk; the extra tail
-/// belongs to later chunks).
+/// belongs to later chunks). `next_step`: [`AutoReset::NextStep`].
 #[inline]
-fn step_chunk<E: Env>(c: Chunk<'_, E>, actions: Actions<'_>, d: usize, act_dim: usize) -> Result<()> {
+fn step_chunk<E: Env>(
+    c: Chunk<'_, E>,
+    actions: Actions<'_>,
+    d: usize,
+    act_dim: usize,
+    next_step: bool,
+) -> Result<()> {
     let rows = c
         .slots
         .iter_mut()
@@ -434,6 +519,12 @@ fn step_chunk<E: Env>(c: Chunk<'_, E>, actions: Actions<'_>, d: usize, act_dim: 
         .zip(c.rewards.iter_mut())
         .zip(c.terminated.iter_mut().zip(c.truncated.iter_mut()));
     for (i, ((((slot, obs), final_obs), reward), (term, trunc))) in rows.enumerate() {
+        if slot.pending_reset {
+            slot.pending_reset = false;
+            slot.env.reset_into(None, obs);
+            (*reward, *term, *trunc) = (0.0, false, false);
+            continue;
+        }
         let action = match actions {
             Actions::Discrete(a) => Action::Discrete(a[i]),
             Actions::Continuous(a) => Action::Continuous(&a[i * act_dim..(i + 1) * act_dim]),
@@ -450,7 +541,11 @@ fn step_chunk<E: Env>(c: Chunk<'_, E>, actions: Actions<'_>, d: usize, act_dim: 
             slot.last_len = slot.ep_len;
             slot.ep_return = 0.0;
             slot.ep_len = 0;
-            slot.env.reset_into(None, obs);
+            if next_step {
+                slot.pending_reset = true;
+            } else {
+                slot.env.reset_into(None, obs);
+            }
         }
     }
     Ok(())
