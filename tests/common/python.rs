@@ -1,7 +1,9 @@
-//! The Gymnasium bridge's test setup: a `herd` built with `--features python` (cargo builds it
-//! into `target/python-bridge`; a no-op when it is up to date) and a Python venv with the
-//! pinned packages of `python/requirements.txt` (`HERD_PYTHON_VENV`, or one made under
-//! `target/python-venv`).
+//! The Python tests' setup: a Python venv with the pinned packages of
+//! `python/requirements.txt` (`HERD_PYTHON_VENV`, or one made under `target/python-venv`), and
+//! in `target/python-bridge` with the `python` profile (so that each reuses the other's
+//! artifacts) either a `herd` built with `--features python` (the Gymnasium bridge's tests) or
+//! the `herd` Python package's wheel, built by maturin and installed into the venv (the
+//! package's tests). Both are no-ops when up to date.
 //!
 //! Without a CPython whose shared libpython exists, the tests print `SKIPPED:` and the reason
 //! — unless `HERD_REQUIRE_PYTHON=1` (as `.ci/run` sets where it finds one), where that is a
@@ -172,26 +174,22 @@ fn setup_package() -> Result<PathBuf, String> {
 
 /// The venv with the `herd` package installed, or `None` (after printing `SKIPPED:`) where no
 /// suitable CPython exists and `HERD_REQUIRE_PYTHON` is not `1`.
-#[allow(dead_code)]
 pub(crate) fn package(test: &str) -> Option<PathBuf> {
     static SETUP: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    match SETUP.get_or_init(setup_package) {
-        Ok(v) => Some(v.clone()),
-        Err(why) if std::env::var("HERD_REQUIRE_PYTHON").as_deref() == Ok("1") => {
-            panic!("HERD_REQUIRE_PYTHON=1 but {why}")
-        }
-        Err(why) => {
-            eprintln!("SKIPPED: {test}: {why}");
-            None
-        }
-    }
+    available(SETUP.get_or_init(setup_package), test)
 }
 
 /// The bridge, or `None` (after printing `SKIPPED:`) where no libpython exists.
 pub(crate) fn bridge(test: &str) -> Option<Bridge> {
     static SETUP: OnceLock<Result<Bridge, String>> = OnceLock::new();
-    match SETUP.get_or_init(setup) {
-        Ok(b) => Some(b.clone()),
+    available(SETUP.get_or_init(setup), test)
+}
+
+/// A setup's result for `test`: the value, a skip (`None`, `SKIPPED:` printed) where Python is
+/// missing, or a panic where `HERD_REQUIRE_PYTHON=1` says it must not be.
+fn available<T: Clone>(setup: &Result<T, String>, test: &str) -> Option<T> {
+    match setup {
+        Ok(v) => Some(v.clone()),
         Err(why) if std::env::var("HERD_REQUIRE_PYTHON").as_deref() == Ok("1") => {
             panic!("HERD_REQUIRE_PYTHON=1 but {why}")
         }
