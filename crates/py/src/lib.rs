@@ -65,21 +65,29 @@ fn space_dict<'py>(py: Python<'py>, space: &Space) -> PyResult<Bound<'py, PyDict
 #[derive(Debug)]
 #[pyclass(module = "herd._native", name = "VecEnv")]
 pub struct NativeVecEnv {
-    venv: Mutex<VecEnv<GymEnv>>,
-    /// The seed of the first reset when `reset()` names none (`seed + i` for environment i).
-    initial_seed: Mutex<Option<u64>>,
-    /// Actions copied out of the caller's array before the GIL is released.
-    discrete: Mutex<Vec<i64>>,
-    continuous: Mutex<Vec<f32>>,
+    /// Everything a call changes, behind one lock (one lock per step).
+    state: Mutex<Stepping>,
     n: usize,
     obs_dim: usize,
     act_dim: usize,
     is_discrete: bool,
 }
 
+/// The mutable half of a [`NativeVecEnv`].
+#[derive(Debug)]
+struct Stepping {
+    venv: VecEnv<GymEnv>,
+    /// The seed of the first reset when `reset()` names none (`seed + i` for environment i).
+    initial_seed: Option<u64>,
+    /// The caller's actions, copied out of its array before the GIL is released (the kind of
+    /// the action space; the other stays empty).
+    discrete: Vec<i64>,
+    continuous: Vec<f32>,
+}
+
 impl NativeVecEnv {
-    fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, VecEnv<GymEnv>>> {
-        self.venv.lock().map_err(|_| PyRuntimeError::new_err("a previous step panicked"))
+    fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, Stepping>> {
+        self.state.lock().map_err(|_| PyRuntimeError::new_err("a previous step panicked"))
     }
 }
 
@@ -105,10 +113,12 @@ impl NativeVecEnv {
         let act_dim = venv.action_space().flat_dim();
         let is_discrete = !venv.action_space().is_continuous();
         Ok(Self {
-            venv: Mutex::new(venv),
-            initial_seed: Mutex::new(Some(seed)),
-            discrete: Mutex::new(vec![0; if is_discrete { n } else { 0 }]),
-            continuous: Mutex::new(vec![0.0; if is_discrete { 0 } else { n * act_dim }]),
+            state: Mutex::new(Stepping {
+                venv,
+                initial_seed: Some(seed),
+                discrete: vec![0; if is_discrete { n } else { 0 }],
+                continuous: vec![0.0; if is_discrete { 0 } else { n * act_dim }],
+            }),
             n,
             obs_dim,
             act_dim,
@@ -131,32 +141,32 @@ impl NativeVecEnv {
     /// The environment id.
     #[getter]
     fn env_id(&self) -> PyResult<String> {
-        Ok(self.lock()?.env(0).id().to_string())
+        Ok(self.lock()?.venv.env(0).id().to_string())
     }
 
     /// The time limit of the id (`max_episode_steps`).
     #[getter]
     fn max_episode_steps(&self) -> PyResult<Option<u32>> {
-        Ok(self.lock()?.env(0).max_episode_steps())
+        Ok(self.lock()?.venv.env(0).max_episode_steps())
     }
 
     /// One environment's observation space, as a dict (see the module's `space_dict`).
     fn observation_space<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        space_dict(py, self.lock()?.observation_space())
+        space_dict(py, self.lock()?.venv.observation_space())
     }
 
     /// One environment's action space, as a dict.
     fn action_space<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        space_dict(py, self.lock()?.action_space())
+        space_dict(py, self.lock()?.venv.action_space())
     }
 
     /// Resets every environment: with `seed`, environment i from `seed + i`; without, from the
     /// constructor's seed the first time and from each environment's own random stream after.
     #[pyo3(signature = (seed = None))]
     fn reset(&self, py: Python<'_>, seed: Option<u64>) -> PyResult<()> {
-        let first = self.initial_seed.lock().map_err(|_| PyRuntimeError::new_err("poisoned"))?.take();
         let mut guard = self.lock()?;
-        let venv: &mut VecEnv<GymEnv> = &mut guard;
+        let first = guard.initial_seed.take();
+        let venv = &mut guard.venv;
         match seed.or(first) {
             Some(s) => py.detach(|| venv.reset(s)),
             None => py.detach(|| venv.reset_unseeded()),
@@ -170,10 +180,10 @@ impl NativeVecEnv {
         if !self.is_discrete {
             return Err(PyValueError::new_err("this environment takes float32 actions: use step_continuous"));
         }
-        let mut buf = self.discrete.lock().map_err(|_| PyRuntimeError::new_err("poisoned"))?;
-        copy_actions(&actions, &mut buf, self.n)?;
-        let (mut guard, a): (_, &[i64]) = (self.lock()?, &buf);
-        let venv: &mut VecEnv<GymEnv> = &mut guard;
+        let mut guard = self.lock()?;
+        let Stepping { venv, discrete, .. } = &mut *guard;
+        copy_actions(&actions, discrete, self.n)?;
+        let a: &[i64] = discrete;
         py.detach(|| venv.step(Actions::Discrete(a))).map_err(to_py)
     }
 
@@ -182,10 +192,10 @@ impl NativeVecEnv {
         if self.is_discrete {
             return Err(PyValueError::new_err("this environment takes int64 actions: use step"));
         }
-        let mut buf = self.continuous.lock().map_err(|_| PyRuntimeError::new_err("poisoned"))?;
-        copy_actions(&actions, &mut buf, self.n * self.act_dim)?;
-        let (mut guard, a): (_, &[f32]) = (self.lock()?, &buf);
-        let venv: &mut VecEnv<GymEnv> = &mut guard;
+        let mut guard = self.lock()?;
+        let Stepping { venv, continuous, .. } = &mut *guard;
+        copy_actions(&actions, continuous, self.n * self.act_dim)?;
+        let a: &[f32] = continuous;
         py.detach(|| venv.step(Actions::Continuous(a))).map_err(to_py)
     }
 
@@ -196,7 +206,8 @@ impl NativeVecEnv {
     fn views<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, pyo3::types::PyTuple>> {
         let py = slf.py();
         let me = slf.borrow();
-        let venv = me.lock()?;
+        let guard = me.lock()?;
+        let venv = &guard.venv;
         let (n, d) = (me.n, me.obs_dim);
         let container = slf.clone().into_any();
         let shape_err = |e: numpy::ndarray::ShapeError| PyRuntimeError::new_err(e.to_string());
@@ -236,7 +247,8 @@ impl NativeVecEnv {
 
     /// Episodes that ended on the last step: `[(env, return, length, truncated), …]`.
     fn completed_episodes<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
-        let venv = self.lock()?;
+        let guard = self.lock()?;
+        let venv = &guard.venv;
         PyList::new(
             py,
             venv.completed_episodes().iter().map(|e| (e.env, e.episode_return, e.length, e.truncated)),

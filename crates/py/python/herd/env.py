@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from . import _native
-from .vector import space_from_spec
+from .vector import random_seed, space_from_spec
 
 __all__ = ["HerdEnv", "make"]
 
@@ -24,7 +24,7 @@ class HerdEnv(gym.Env):
     def __init__(self, env_id: str, *, seed: Optional[int] = None):
         super().__init__()
         if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+            seed = random_seed()
         self._seed0 = int(seed)
         self._env = _native.VecEnv(env_id, 1, self._seed0, 1, True)
         self._views = self._env.views()

@@ -37,6 +37,11 @@ def space_from_spec(spec: dict) -> gym.Space:
     return gym.spaces.Box(low=low, high=high, shape=shape, dtype=np.float32)
 
 
+def random_seed() -> int:
+    """A fresh non-negative 63-bit seed from the OS's entropy (for ``seed=None``)."""
+    return int(np.random.SeedSequence().generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
 def env_ids() -> list:
     """The ids of herd's native environments."""
     return [s["id"] for s in _native.env_specs()]
@@ -98,7 +103,7 @@ class HerdVectorEnv(gym.vector.VectorEnv):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, not {num_envs}")
         if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+            seed = random_seed()
         if seed < 0:
             raise ValueError(f"seed must be non-negative, not {seed}")
         self._env = _native.VecEnv(
