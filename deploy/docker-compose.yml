@@ -17,6 +17,8 @@
 #   HERD_METRICS_PORT  host port for the learner's Prometheus /metrics (9090)
 #   HERD_TOKEN         bearer token; set it and add --set server.auth_token_env=HERD_TOKEN
 #                      to the learner's command to require it (the actors send it when set)
+#   HERD_SET           config overrides for the learner, comma-separated KEY=VALUE
+#                      (HERD_SET='seed=2,ppo.lr=3e-4'), applied before its --set arguments
 #
 # The learner always starts with --resume: a fresh volume starts a new run, and a restarted
 # container continues the run from its newest checkpoint (same run id and step counters).
@@ -45,6 +47,7 @@ services:
     environment:
       RUST_LOG: ${RUST_LOG:-info}
       HERD_TOKEN: ${HERD_TOKEN:-}
+      HERD_SET: ${HERD_SET:-}
     volumes:
       - ${HERD_CONFIG_DIR:-../configs}:/etc/herd:ro
       # checkpoints/, tensorboard/, metrics.csv, summary.json of the run

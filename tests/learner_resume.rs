@@ -63,5 +63,33 @@ fn killed_learner_resumes_from_its_checkpoint() {
         let s = status(&rt, &mut c);
         s.connected_actors == 2 && s.env_steps > saved_steps + 20_000
     });
+
+    // TensorBoard: each session's event file opens with a SessionLog.START at the step it
+    // started from — the resumed one at the checkpoint's — so TensorBoard purges the points the
+    // killed session logged past its last checkpoint. Read as TensorBoard reads a run, every
+    // series then moves forward only, one point per episode.
+    use herd_learner::telemetry::tensorboard::{read_run_scalars, read_session_starts};
+    let tb = run.join("tensorboard");
+    wait_for(Duration::from_secs(30), "the resumed session's first reporting window", || {
+        read_run_scalars(&tb).unwrap().iter().any(|(t, s, _)| t == "charts/sps" && *s > saved_steps as i64)
+    });
+    let mut files: Vec<_> = std::fs::read_dir(&tb).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    assert_eq!(files.len(), 2, "{files:?}");
+    assert_eq!(read_session_starts(&files[0]).unwrap(), [0]);
+    assert_eq!(read_session_starts(&files[1]).unwrap(), [saved_steps as i64]);
+    let scalars = read_run_scalars(&tb).unwrap();
+    for tag in ["charts/episodic_return", "charts/episodic_length", "charts/mean_return_last20", "charts/sps"]
+    {
+        let steps: Vec<i64> = scalars.iter().filter(|(t, _, _)| t == tag).map(|(_, s, _)| *s).collect();
+        assert!(!steps.is_empty(), "{tag}: no points");
+        assert!(steps.windows(2).all(|w| w[0] <= w[1]), "{tag} goes back: {steps:?}");
+    }
+    let count = |tag: &str| scalars.iter().filter(|(t, _, _)| t == tag).count();
+    let (episodes, windows) = (count("charts/episodic_return"), count("charts/mean_return_last20"));
+    assert!(
+        episodes > 10 * windows.max(1),
+        "{episodes} episode points in {windows} windows: one per episode"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

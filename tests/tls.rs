@@ -54,6 +54,36 @@ fn actor_trains_over_tls() {
         let s = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
         s.connected_actors == 1 && s.env_steps > 20_000
     });
+    // By IP address, the certificate (issued for `localhost` only) verifies only when the
+    // actor is told the name to check: `--tls-domain`.
+    let by_ip = format!("https://127.0.0.1:{port}");
+    let mut actor_cmd = actor_command();
+    actor_cmd.arg("--learner").arg(&by_ip).arg("--tls-ca").arg(&cert).args(["--tls-domain", "localhost"]);
+    let _second = Proc(
+        actor_cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap(),
+    );
+    wait_for(Duration::from_secs(60), "the actor connecting by IP with --tls-domain", || {
+        rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().connected_actors == 2
+    });
+    // `herd status` over TLS: with the CA and the name it answers; without the name, it says
+    // why it cannot (the certificate is not valid for 127.0.0.1), naming the address.
+    let status = |extra: &[&str]| {
+        std::process::Command::new(herd_bin())
+            .args(["status", &by_ip, "--json", "--tls-ca"])
+            .arg(&cert)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = status(&["--tls-domain", "localhost"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["connected_actors"], 2, "{v}");
+    let out = status(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.starts_with("error: ") && err.contains(&by_ip), "{err}");
+    assert!(err.to_lowercase().contains("certificate"), "the cause, not just \"transport error\": {err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
     // Plaintext HTTP/2 to a TLS port fails.
     let plain = rt.block_on(async {
         let opts = herd_wire::ConnectOptions {

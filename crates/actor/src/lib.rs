@@ -63,6 +63,9 @@ pub struct ActorOptions {
     pub token: Option<String>,
     /// PEM CA certificate that signed the learner's certificate (TLS).
     pub tls_ca: Option<PathBuf>,
+    /// The name the learner's certificate must carry, when it differs from the URL's host (a
+    /// learner reached by IP address, or through a proxy, with a certificate for `learner`).
+    pub tls_domain: Option<String>,
     /// Environment threads (overrides the learner's suggestion when set).
     pub env_threads: Option<u32>,
     /// Give up after this many consecutive failed connection attempts (None: never).
@@ -92,8 +95,11 @@ pub struct ActorArgs {
     #[arg(long, default_value = "HERD_TOKEN")]
     pub token_env: String,
     /// PEM CA certificate for a TLS learner.
-    #[arg(long)]
+    #[arg(long, env = "HERD_TLS_CA")]
     pub tls_ca: Option<PathBuf>,
+    /// The name to verify the learner's certificate against, when the URL's host is not in it.
+    #[arg(long, env = "HERD_TLS_DOMAIN")]
+    pub tls_domain: Option<String>,
     /// Environment threads (default: what the learner suggests).
     #[arg(long)]
     pub env_threads: Option<u32>,
@@ -112,6 +118,7 @@ impl ActorArgs {
             learner: self.learner,
             token: std::env::var(&self.token_env).ok(),
             tls_ca: self.tls_ca,
+            tls_domain: self.tls_domain,
             env_threads: self.env_threads,
             max_attempts: None,
             env: self.env,

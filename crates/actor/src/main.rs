@@ -1,6 +1,5 @@
 //! `herd-actor --learner URL`: one actor process.
 
-use anyhow::Result;
 use clap::Parser;
 use herd_actor::{ActorArgs, run_actor};
 
@@ -15,9 +14,9 @@ struct Cli {
     args: ActorArgs,
 }
 
-fn main() -> Result<()> {
+fn main() {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
     herd_wire::logging::init();
-    Ok(run_actor(Cli::parse().args.options())?)
+    herd_wire::exit::exit_on_error(run_actor(Cli::parse().args.options()));
 }

@@ -30,7 +30,7 @@ async fn connect(opts: &ActorOptions) -> Result<herd_wire::Client> {
         url: opts.learner.clone(),
         token: opts.token.clone(),
         tls_ca: opts.tls_ca.clone(),
-        tls_domain: None,
+        tls_domain: opts.tls_domain.clone(),
         connect_timeout: Some(Duration::from_secs(5)),
         request_timeout: None,
         keepalive: Some((Duration::from_secs(5), Duration::from_secs(10))),

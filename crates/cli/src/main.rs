@@ -4,10 +4,13 @@
 
 mod bench;
 mod child;
+mod config;
 mod env;
 mod eval;
 mod health;
+mod plot;
 mod status;
+mod sweep;
 mod train;
 
 use anyhow::Result;
@@ -17,6 +20,7 @@ use eval::EvalArgs;
 use health::{HealthArgs, health_main};
 use herd_actor::ActorArgs;
 use herd_learner::args::LearnerArgs;
+use herd_wire::logging::{LOG_FORMAT_ENV, LogFormat};
 use status::StatusArgs;
 use train::TrainArgs;
 
@@ -27,20 +31,44 @@ use train::TrainArgs;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// herd: a distributed reinforcement-learning system (IMPALA-style actors and learner).
+/// herd trains reinforcement-learning agents: actors step vectorised environments with the
+/// current policy and stream trajectories over gRPC to a learner (IMPALA, PPO, DQN, SAC), which
+/// sends new weights back.
+///
+/// `herd train` runs a preset (`herd presets`) or a config file with its learner and actors as
+/// processes on this machine; `herd learner` and `herd actor` run the two roles on separate
+/// machines with the same code path. Every config key: `herd config show PRESET`.
 #[derive(Debug, Parser)]
-#[command(name = "herd", version, about)]
+#[command(name = "herd", version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Log lines as text or as one JSON object each (for log collectors).
+    #[arg(long, global = true, env = LOG_FORMAT_ENV, default_value = "text", value_parser = ["text", "json"])]
+    log_format: String,
 }
 
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Train: a learner and the configured actors as separate processes on loopback.
     Train(TrainArgs),
+    /// The presets compiled into this binary: environment, algorithm, budget, time to solve.
+    Presets {
+        /// One JSON object per preset instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// A config as the learner resolves it (`show`), or the config's JSON Schema (`schema`).
+    #[command(subcommand)]
+    Config(config::ConfigCommand),
     /// Deterministic evaluation of a run directory or a policy file.
     Eval(EvalArgs),
+    /// Learning curves of run directories as PNG or SVG: seeds of one config aggregated (IQM
+    /// with a 95 % bootstrap band), several configs as panels.
+    Plot(plot::PlotArgs),
+    /// Hyperparameter search over config keys (grid and random), seeds per trial, hopeless runs
+    /// stopped early (median rule), trials ranked by the IQM of the objective.
+    Sweep(sweep::SweepArgs),
     /// Print a running learner's status.
     Status(StatusArgs),
     /// grpc.health.v1 check of a learner: exit 0 when SERVING (container health checks).
@@ -67,6 +95,9 @@ enum Command {
         /// learning: comma-separated preset file stems in configs/ (default: every configs/*.toml).
         #[arg(long, value_delimiter = ',')]
         presets: Vec<String>,
+        /// learning: keep every run directory in DIR (for `herd plot DIR`).
+        #[arg(long, value_name = "DIR")]
+        keep_runs: Option<std::path::PathBuf>,
     },
     /// The environments this build can step, and checks of one (`list`, `check`).
     #[command(subcommand)]
@@ -77,25 +108,46 @@ enum Command {
     Actor(ActorArgs),
 }
 
-fn main() -> Result<()> {
+fn main() {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
-    herd_wire::logging::init();
     let cli = Cli::parse();
-    match cli.command {
+    let format: LogFormat = cli.log_format.parse().unwrap_or_default();
+    // SAFETY: still before any other thread exists. `herd train`'s children inherit it.
+    unsafe { std::env::set_var(LOG_FORMAT_ENV, format.name()) };
+    herd_wire::logging::init_with(format);
+    // A user's mistake is one clear line (with its causes), whatever RUST_BACKTRACE says; a
+    // bug panics and gets Rust's report.
+    if let Err(e) = run(cli.command) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(command: Command) -> Result<()> {
+    match command {
         Command::Train(a) => {
             let s = train::train_main(a)?;
             if !s.solved {
                 std::process::exit(2);
             }
         }
+        Command::Presets { json } => config::presets_main(json)?,
+        Command::Config(c) => config::config_main(c)?,
         Command::Eval(a) => {
             eval::eval_main(a)?;
         }
+        Command::Plot(a) => {
+            plot::plot_main(a)?;
+        }
         Command::Status(a) => status::status_main(a)?,
+        Command::Sweep(a) => {
+            sweep::sweep_main(a)?;
+        }
         Command::Health(a) => std::process::exit(health_main(&a)),
-        Command::Bench { suite, json, repeat_seconds, repeats, seeds, presets } => {
-            let learning = bench::learning::LearningOptions { seeds, presets, ..Default::default() };
+        Command::Bench { suite, json, repeat_seconds, repeats, seeds, presets, keep_runs } => {
+            let learning =
+                bench::learning::LearningOptions { seeds, presets, keep_runs, ..Default::default() };
             let opts = BenchOptions { repeat_seconds, repeats, json, learning };
             let suites: &[&str] =
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };

@@ -15,6 +15,17 @@ pub(crate) struct StatusArgs {
     /// Environment variable holding the bearer token.
     #[arg(long, default_value = "HERD_TOKEN")]
     pub token_env: String,
+    /// PEM CA certificate that signed the learner's certificate (an https:// URL).
+    #[arg(long, env = "HERD_TLS_CA")]
+    pub tls_ca: Option<std::path::PathBuf>,
+    /// The name to verify the learner's certificate against, when the URL's host is not in it.
+    #[arg(long, env = "HERD_TLS_DOMAIN")]
+    pub tls_domain: Option<String>,
+}
+
+/// A finite number as JSON, NaN and infinities as `null`.
+fn finite(v: f64) -> serde_json::Value {
+    if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null }
 }
 
 /// Prints a running learner's `Status`.
@@ -23,11 +34,16 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
     let opts = ConnectOptions {
         url: args.url.clone(),
         token: std::env::var(&args.token_env).ok(),
+        tls_ca: args.tls_ca.clone(),
+        tls_domain: args.tls_domain.clone(),
         ..Default::default()
     };
     let s = rt.block_on(async {
         let mut client = herd_wire::connect(&opts).await?;
-        Ok::<_, anyhow::Error>(client.status(pb::StatusRequest {}).await?.into_inner())
+        let reply = client.status(pb::StatusRequest {}).await.map_err(|s| {
+            anyhow::anyhow!("{}: Status failed: {} ({})", args.url, s.message(), s.code().description())
+        })?;
+        Ok::<_, anyhow::Error>(reply.into_inner())
     })?;
     if args.json {
         let rejected: serde_json::Map<String, serde_json::Value> =
@@ -39,6 +55,8 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             "rollouts_accepted": s.rollouts_accepted, "rollouts_trained": s.rollouts_trained, "rejected": rejected,
             "mean_return_last20": if s.mean_return_last20.is_finite() { serde_json::json!(s.mean_return_last20) } else { serde_json::Value::Null },
             "episodes": s.episodes, "queue_depth": s.queue_depth, "wall_seconds": s.wall_seconds, "finished": s.finished,
+            "eval_mean_return": finite(s.eval_mean_return), "eval_env_steps": s.eval_env_steps,
+            "best_eval_return": finite(s.best_eval_return),
         });
         println!("{v}");
     } else {
@@ -54,6 +72,12 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             s.env_steps, s.updates, s.policy_version, s.sps
         );
         println!("  mean return (last 20) {:.2} over {} episodes", s.mean_return_last20, s.episodes);
+        if s.eval_mean_return.is_finite() {
+            println!(
+                "  evaluation {:.2} at {} env steps (best {:.2})",
+                s.eval_mean_return, s.eval_env_steps, s.best_eval_return
+            );
+        }
         println!(
             "  actors {}   policy lag mean {:.2} max {}   queue {}",
             s.connected_actors, s.policy_lag_mean, s.policy_lag_max, s.queue_depth

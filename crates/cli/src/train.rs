@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use herd_learner::args::LISTENING;
-use herd_learner::config::TrainConfig;
+use herd_learner::config::{ConfigSource, DEFAULT_PRESET, TrainConfig, env_overrides};
 use herd_learner::run::Summary;
 use herd_wire::{ConnectOptions, pb};
 
@@ -18,10 +18,11 @@ use crate::child::{Children, InterruptGuard, interrupted};
 /// `herd train`'s arguments.
 #[derive(Debug, Args)]
 pub(crate) struct TrainArgs {
-    /// The TOML training config.
-    #[arg(default_value = "configs/cartpole-impala.toml")]
-    pub config: PathBuf,
-    /// Override a config key (repeatable), e.g. `--set seed=3 --set total_env_steps=200000`.
+    /// The training config: a preset's name (`herd presets`) or a TOML file.
+    #[arg(default_value = DEFAULT_PRESET, value_name = "PRESET|FILE")]
+    pub config: String,
+    /// Override a config key (repeatable), e.g. `--set seed=3 --set total_env_steps=200000`;
+    /// after the entries of $HERD_SET (comma-separated KEY=VALUE).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Run directory (default: runs/<env>-<algo>-<unix time>).
@@ -45,7 +46,8 @@ pub(crate) struct TrainArgs {
 
 /// `herd train`: a learner and N actors as separate processes on loopback.
 pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
-    let cfg = TrainConfig::load(&args.config, &args.set)?;
+    let source = ConfigSource::resolve(&args.config)?;
+    let cfg = TrainConfig::from_source(&source, &[env_overrides(), args.set.clone()].concat())?;
     let run_dir = args.run_dir.clone().unwrap_or_else(|| {
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -62,7 +64,7 @@ pub(crate) fn train_main(args: TrainArgs) -> Result<Summary> {
     learner_cmd
         .arg("learner")
         .arg("--config")
-        .arg(&args.config)
+        .arg(source.arg())
         .arg("--listen")
         .arg("127.0.0.1:0")
         .arg("--run-dir")

@@ -148,6 +148,13 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     );
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<pb::learner_server::LearnerServer<LearnerService>>().await;
+    // gRPC server reflection (`grpcurl -plaintext HOST:PORT list`, `… describe herd.v1.Learner`):
+    // the schema only, which the public proto holds anyway, so it is served without the token.
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| LearnerError::Transport(format!("gRPC reflection: {e}")))?;
 
     let listener = tokio::net::TcpListener::bind(opts.listen)
         .await
@@ -182,6 +189,10 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             .map_err(|e| LearnerError::Io { path: "herd-trainer thread".into(), source: e })?
     };
 
+    // On a signal the health service answers NOT_SERVING (the server as a whole and the
+    // Learner service) for `server.shutdown_grace_seconds` before the server stops taking calls,
+    // so that load balancers and readiness probes see the learner go before it is gone.
+    let grace = Duration::from_secs_f64(cfg.server.shutdown_grace_seconds);
     let shutdown = {
         let (stop_tx, mut stop_rx) = (stop_tx.clone(), stop_rx.clone());
         async move {
@@ -189,8 +200,14 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
                 _ = herd_wire::signal::shutdown_signal() => {
                     tracing::info!("signal received: final checkpoint and exit");
                     let _ = stop_tx.send(true);
+                    health_reporter.set_not_serving::<pb::learner_server::LearnerServer<LearnerService>>().await;
+                    health_reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+                    tokio::time::sleep(grace).await;
                 }
-                _ = stop_rx.wait_for(|s| *s) => {}
+                _ = stop_rx.wait_for(|s| *s) => {
+                    health_reporter.set_not_serving::<pb::learner_server::LearnerServer<LearnerService>>().await;
+                    health_reporter.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+                }
             }
         }
     };
@@ -199,14 +216,17 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         let mut stop_rx = stop_rx.clone();
         async move {
             let _ = stop_rx.wait_for(|s| *s).await;
-            tokio::time::sleep(Duration::from_secs(5)).await;
+            tokio::time::sleep(grace + Duration::from_secs(5)).await;
         }
     };
     on_listening(addr);
     tracing::info!(%addr, run_id = %run_id, "learner listening");
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-    let serving =
-        server.add_service(health).add_service(grpc).serve_with_incoming_shutdown(incoming, shutdown);
+    let serving = server
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(grpc)
+        .serve_with_incoming_shutdown(incoming, shutdown);
     let served = tokio::select! {
         r = serving => r,
         _ = hard_stop => Ok(()),

@@ -9,17 +9,23 @@
 //!   [`herd_core::rollout::Rollout`] or is rejected with a precise status.
 //! - [`connect`]: the one client connector (TLS, bearer-token interceptor) that the actor and
 //!   the command-line tools use; [`auth`]: the server's token check; [`signal`]: shutdown on
-//!   SIGTERM/SIGINT; [`logging`]: the binaries' one logging set-up.
+//!   SIGTERM/SIGINT; [`logging`]: the binaries' one logging set-up; [`exit`]: how they end on
+//!   an error (one line, no backtrace).
 
 #[allow(missing_docs, clippy::all, missing_debug_implementations, unreachable_pub)]
 pub mod pb {
     tonic::include_proto!("herd.v1");
+
+    /// The encoded `FileDescriptorSet` of `herd/v1/herd.proto`: what the learner's gRPC server
+    /// reflection serves (`grpcurl -plaintext HOST:PORT list`).
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("herd_descriptor");
 }
 
 pub mod auth;
 pub mod connect;
 pub mod convert;
 mod error;
+pub mod exit;
 pub mod logging;
 pub mod signal;
 pub mod tensor;

@@ -13,12 +13,11 @@ struct Cli {
     args: ActorArgs,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() {
     // SAFETY: first statement of main, before any other thread exists.
     unsafe { herd_core::policy::set_matmul_threads(1) };
     herd_wire::logging::init();
     let mut registry = EnvRegistry::builtin();
-    registry.register(Catch::info(), Catch::new)?;
-    run(Cli::parse().args.options(), registry)?;
-    Ok(())
+    herd_wire::exit::exit_on_error(registry.register(Catch::info(), Catch::new).map(|_| ()));
+    herd_wire::exit::exit_on_error(run(Cli::parse().args.options(), registry));
 }

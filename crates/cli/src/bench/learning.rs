@@ -37,11 +37,13 @@ pub(crate) struct LearningOptions {
     pub presets: Vec<String>,
     /// Where the presets live (relative to the working directory).
     pub configs_dir: PathBuf,
+    /// Keep every run directory here (`herd plot DIR` draws them) instead of deleting it.
+    pub keep_runs: Option<PathBuf>,
 }
 
 impl Default for LearningOptions {
     fn default() -> Self {
-        Self { seeds: 5, presets: Vec::new(), configs_dir: PathBuf::from("configs") }
+        Self { seeds: 5, presets: Vec::new(), configs_dir: PathBuf::from("configs"), keep_runs: None }
     }
 }
 
@@ -127,9 +129,9 @@ pub(crate) fn list_presets(dir: &Path, wanted: &[String]) -> Result<Vec<(String,
 
 /// Runs one preset for one seed; a failed run is an `Err` inside the result, an interrupt an
 /// `Err` of the call.
-fn run_one(exe: &Path, preset: &Path, seed: u64, scratch: &Path) -> Result<RunResult> {
+fn run_one(exe: &Path, preset: &Path, seed: u64, scratch: &Path, keep: Option<&Path>) -> Result<RunResult> {
     let name = format!("{}-seed{seed}", preset.file_stem().and_then(|s| s.to_str()).unwrap_or("preset"));
-    let run_dir = scratch.join(&name);
+    let run_dir = keep.unwrap_or(scratch).join(&name);
     let log_path = scratch.join(format!("{name}.log"));
     let _ = std::fs::remove_dir_all(&run_dir);
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
@@ -158,7 +160,7 @@ fn run_one(exe: &Path, preset: &Path, seed: u64, scratch: &Path) -> Result<RunRe
             }),
         _ => Err(format!("herd train exited with {status}; see {}", log_path.display())),
     };
-    if summary.is_ok() {
+    if summary.is_ok() && keep.is_none() {
         let _ = std::fs::remove_dir_all(&run_dir);
         let _ = std::fs::remove_file(&log_path);
     }
@@ -223,6 +225,9 @@ pub(crate) fn bench_learning(opts: &LearningOptions, json: bool) -> Result<Vec<(
     let exe = std::env::current_exe().context("locating the herd executable")?;
     let scratch = std::env::temp_dir().join(format!("herd-bench-learning-{}", std::process::id()));
     std::fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    if let Some(k) = &opts.keep_runs {
+        std::fs::create_dir_all(k).with_context(|| format!("creating {}", k.display()))?;
+    }
     let _signals = InterruptGuard::install();
     let params = BootstrapParams::default();
     let mut out = Vec::new();
@@ -230,7 +235,7 @@ pub(crate) fn bench_learning(opts: &LearningOptions, json: bool) -> Result<Vec<(
     for (stem, path) in &presets {
         let mut runs = Vec::new();
         for seed in 1..=opts.seeds {
-            let r = run_one(&exe, path, seed, &scratch)
+            let r = run_one(&exe, path, seed, &scratch, opts.keep_runs.as_deref())
                 .with_context(|| format!("{stem}, seed {seed} (logs in {})", scratch.display()))?;
             if json {
                 println!("{}", run_line(stem, &r));
@@ -313,6 +318,8 @@ mod tests {
             rollouts_accepted: 1,
             rollouts_trained: 1,
             rejected: Default::default(),
+            final_eval_return: None,
+            best_eval_return: None,
         }
     }
 

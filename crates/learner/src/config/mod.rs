@@ -11,7 +11,9 @@
 //! written in one place, `check.rs`. What ties sections together is checked here.
 
 mod check;
+mod preset;
 mod sections;
+mod show;
 
 use std::path::Path;
 
@@ -20,13 +22,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::LearnerError;
 use check::Check;
+pub use preset::{ConfigSource, DEFAULT_PRESET, ENV_SET, Preset, env_overrides, split_overrides};
 pub use sections::{
-    ActivationName, ActorsConfig, DqnConfig, EnvConfig, ImpalaConfig, LearnerConfig, MAX_MLP_INPUTS,
-    OptimizerName, PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName, ServerConfig,
+    ActivationName, ActorsConfig, DqnConfig, EnvConfig, EvalConfig, ImpalaConfig, LearnerConfig,
+    MAX_MLP_INPUTS, OptimizerName, PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName,
+    ServerConfig, SolveOn,
 };
+pub use show::{annotated_toml, json_schema};
 
 /// Which learning algorithm the learner runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Algo {
     /// IMPALA: V-trace off-policy actor-critic (Espeholt et al. 2018).
@@ -54,7 +59,7 @@ impl Algo {
 }
 
 /// Everything a run needs. Written back, resolved, into the run directory as `config.toml`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     /// The learning algorithm.
@@ -96,15 +101,23 @@ pub struct TrainConfig {
     /// The gRPC server.
     #[serde(default)]
     pub server: ServerConfig,
+    /// Periodic evaluation, the best checkpoint and what "solved" is judged on.
+    #[serde(default)]
+    pub eval: EvalConfig,
 }
 
 impl TrainConfig {
     /// Reads `path`, applies `overrides` (`KEY=VALUE`), and validates.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, LearnerError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| LearnerError::Config(format!("{}: {e}", path.display())))?;
+        Self::from_source(&ConfigSource::File(path.to_path_buf()), overrides)
+    }
+
+    /// Reads a preset or a file, applies `overrides` (`KEY=VALUE`), and validates; errors name
+    /// the source.
+    pub fn from_source(source: &ConfigSource, overrides: &[String]) -> Result<Self, LearnerError> {
+        let text = source.read()?;
         Self::parse(&text, overrides).map_err(|e| match e {
-            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", path.display())),
+            LearnerError::Config(m) => LearnerError::Config(format!("{}: {m}", source.label())),
             other => other,
         })
     }
@@ -115,9 +128,12 @@ impl TrainConfig {
         for o in overrides {
             apply_override(&mut doc, o)?;
         }
-        let mut cfg: TrainConfig = toml::Value::Table(doc)
-            .try_into()
-            .map_err(|e: toml::de::Error| LearnerError::Config(e.message().to_string()))?;
+        let mut cfg: TrainConfig =
+            serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
+                let path = e.path().to_string();
+                let message = e.into_inner().message().to_string();
+                LearnerError::Config(if path == "." { message } else { format!("{path}: {message}") })
+            })?;
         cfg.fill_defaults();
         cfg.validate()?;
         Ok(cfg)
@@ -211,6 +227,7 @@ impl TrainConfig {
         }
         c.section("learner", |c| self.learner.check(c));
         c.section("server", |c| self.server.check(c));
+        c.section("eval", |c| self.eval.check(c, &self.env_id));
         c.finish()
     }
 
@@ -248,6 +265,11 @@ impl TrainConfig {
                 format_args!("an algorithm for discrete actions on {} (sac needs a Box)", self.env_id),
             );
         }
+    }
+
+    /// The seed of the evaluation environments.
+    pub fn eval_seed(&self) -> u64 {
+        self.eval.seed.unwrap_or(self.seed.wrapping_add(1_000_000))
     }
 
     /// The mean return at which the run counts as solved.

@@ -214,5 +214,8 @@ pub fn status_response(shared: &Shared) -> pb::StatusResponse {
         queue_depth: live.queue_depth,
         wall_seconds: wall,
         finished: shared.budget_reached.load(Ordering::Acquire),
+        eval_mean_return: st.eval.last_mean_return.unwrap_or(f64::NAN),
+        eval_env_steps: st.eval.last_env_steps.unwrap_or(0),
+        best_eval_return: st.eval.best_mean_return.unwrap_or(f64::NAN),
     }
 }

@@ -69,9 +69,9 @@ pub const COUNTERS: [Series; 6] =
 
 /// Actors with an open rollout stream.
 pub const CONNECTED_ACTORS: Series = series("herd_connected_actors", "Actors with an open rollout stream.");
-/// `charts/episodic_return`.
-pub const EPISODIC_RETURN: Series = series(
-    "herd_charts_episodic_return",
+/// `charts/mean_return_last20`.
+pub const MEAN_RETURN_LAST20: Series = series(
+    "herd_charts_mean_return_last20",
     "Mean return of the last 20 training episodes (NaN before the first).",
 );
 /// `charts/sps`.
@@ -120,7 +120,7 @@ pub const EXTRA: Series = series(
 /// Every gauge.
 pub const GAUGES: [Series; 12] = [
     CONNECTED_ACTORS,
-    EPISODIC_RETURN,
+    MEAN_RETURN_LAST20,
     SPS,
     POLICY_LAG_MEAN,
     QUEUE_DEPTH,

@@ -38,7 +38,7 @@ struct Event {
     /// Global step: the x axis of TensorBoard's charts.
     #[prost(int64, tag = "2")]
     step: i64,
-    #[prost(oneof = "What", tags = "3, 5")]
+    #[prost(oneof = "What", tags = "3, 5, 7")]
     what: Option<What>,
 }
 
@@ -50,7 +50,25 @@ enum What {
     FileVersion(String),
     #[prost(message, tag = "5")]
     Summary(Summary),
+    /// A session started (or stopped): what TensorBoard purges orphaned points by.
+    #[prost(message, tag = "7")]
+    SessionLog(SessionLog),
 }
+
+/// `SessionLog` from `event.proto`.
+#[derive(Clone, PartialEq, prost::Message)]
+struct SessionLog {
+    /// `SessionLog.SessionStatus`: 1 is `START`.
+    #[prost(int32, tag = "1")]
+    status: i32,
+    #[prost(string, tag = "2")]
+    checkpoint_path: String,
+    #[prost(string, tag = "3")]
+    msg: String,
+}
+
+/// `SessionLog.SessionStatus.START`.
+const SESSION_START: i32 = 1;
 
 /// `Summary` from `summary.proto`.
 #[derive(Clone, PartialEq, prost::Message)]
@@ -86,13 +104,16 @@ fn masked_crc32c(data: &[u8]) -> u32 {
     crc.rotate_right(15).wrapping_add(CRC_MASK_DELTA)
 }
 
-/// Frames `data` as one TFRecord.
+/// Frames `data` as one TFRecord, handed to `out` in one `write_all`: a `BufWriter` then
+/// only ever flushes whole records, so a writer killed between flushes leaves none cut short.
 fn write_record(out: &mut impl Write, data: &[u8]) -> io::Result<()> {
     let len = (data.len() as u64).to_le_bytes();
-    out.write_all(&len)?;
-    out.write_all(&masked_crc32c(&len).to_le_bytes())?;
-    out.write_all(data)?;
-    out.write_all(&masked_crc32c(data).to_le_bytes())
+    let mut record = Vec::with_capacity(data.len() + 16);
+    record.extend_from_slice(&len);
+    record.extend_from_slice(&masked_crc32c(&len).to_le_bytes());
+    record.extend_from_slice(data);
+    record.extend_from_slice(&masked_crc32c(data).to_le_bytes());
+    out.write_all(&record)
 }
 
 /// Reads one TFRecord; `Ok(None)` at a clean end of input (no byte of a new record).
@@ -148,9 +169,21 @@ fn read_full(input: &mut impl Read, buf: &mut [u8]) -> io::Result<usize> {
 
 /// Reads and decodes every event of a file, validating both CRCs of every record.
 fn read_events(path: &Path) -> io::Result<Vec<Event>> {
+    read_events_from(path, false)
+}
+
+/// The events of a file; with `tolerate_cut`, a last record cut short ends the file instead of
+/// failing (TensorBoard reads a file being written, or left by a killed writer, this way).
+fn read_events_from(path: &Path, tolerate_cut: bool) -> io::Result<Vec<Event>> {
     let mut input = BufReader::new(File::open(path)?);
     let mut events = Vec::new();
-    while let Some(data) = read_record(&mut input)? {
+    loop {
+        let data = match read_record(&mut input) {
+            Ok(Some(d)) => d,
+            Ok(None) => break,
+            Err(e) if tolerate_cut && e.kind() == io::ErrorKind::UnexpectedEof => break,
+            Err(e) => return Err(e),
+        };
         let event = Event::decode(data.as_slice())
             .map_err(|e| io::Error::new(io::ErrorKind::InvalidData, format!("bad Event protobuf: {e}")))?;
         events.push(event);
@@ -171,6 +204,50 @@ pub fn read_scalars(path: &Path) -> io::Result<Vec<(String, i64, f32)>> {
                 if let Some(ValueKind::SimpleValue(v)) = value.value {
                     scalars.push((value.tag, event.step, v));
                 }
+            }
+        }
+    }
+    Ok(scalars)
+}
+
+/// The global steps of the `SessionLog.START` events in the file at `path`, in file order (a
+/// last record cut short ends the file, as in [`read_run_scalars`]).
+pub fn read_session_starts(path: &Path) -> io::Result<Vec<i64>> {
+    Ok(read_events_from(path, true)?
+        .into_iter()
+        .filter_map(|e| match e.what {
+            Some(What::SessionLog(l)) if l.status == SESSION_START => Some(e.step),
+            _ => None,
+        })
+        .collect())
+}
+
+/// The scalars of every event file (`*tfevents*`) in `dir`, as TensorBoard shows them: files
+/// in name order (their names start with the creation time), a last record cut short (a
+/// writer killed, or still writing) ending its file, and at each `SessionLog.START`
+/// at step `s` every point read so far at a step ≥ `s` dropped (TensorBoard's
+/// `EventAccumulator._Purge`: a restarted session's points replace the crashed one's).
+pub fn read_run_scalars(dir: &Path) -> io::Result<Vec<(String, i64, f32)>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.contains("tfevents")))
+        .collect();
+    files.sort();
+    let mut scalars: Vec<(String, i64, f32)> = Vec::new();
+    for file in files {
+        for event in read_events_from(&file, true)? {
+            match event.what {
+                Some(What::SessionLog(l)) if l.status == SESSION_START => {
+                    scalars.retain(|(_, step, _)| *step < event.step);
+                }
+                Some(What::Summary(summary)) => {
+                    for value in summary.value {
+                        if let Some(ValueKind::SimpleValue(v)) = value.value {
+                            scalars.push((value.tag, event.step, v));
+                        }
+                    }
+                }
+                _ => {}
             }
         }
     }
@@ -234,6 +311,22 @@ impl EventWriter {
                     tag: tag.to_owned(),
                     value: Some(ValueKind::SimpleValue(value as f32)),
                 }],
+            })),
+        })
+    }
+
+    /// Appends a `SessionLog.START` at global step `step`: TensorBoard drops the points it
+    /// has read at steps ≥ `step` (from earlier files of the run), so a run resumed from a
+    /// checkpoint does not show the crashed session's points past that checkpoint.
+    pub fn session_start(&mut self, step: i64) -> io::Result<()> {
+        let wall_time = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_secs_f64();
+        self.write_event(&Event {
+            wall_time,
+            step,
+            what: Some(What::SessionLog(SessionLog {
+                status: SESSION_START,
+                checkpoint_path: String::new(),
+                msg: String::new(),
             })),
         })
     }
@@ -341,6 +434,44 @@ mod tests {
             })),
         };
         assert_eq!(event.encode_to_vec(), EXPECTED);
+    }
+
+    #[test]
+    fn session_start_is_encoded_as_tensorboard_does() {
+        // From TensorBoard 2.20's protos: e = event_pb2.Event(wall_time=1.5, step=7);
+        // e.session_log.status = event_pb2.SessionLog.START; list(e.SerializeToString()).
+        const EXPECTED: [u8; 15] = [9, 0, 0, 0, 0, 0, 0, 248, 63, 16, 7, 58, 2, 8, 1];
+        let event = Event {
+            wall_time: 1.5,
+            step: 7,
+            what: Some(What::SessionLog(SessionLog {
+                status: SESSION_START,
+                checkpoint_path: String::new(),
+                msg: String::new(),
+            })),
+        };
+        assert_eq!(event.encode_to_vec(), EXPECTED);
+    }
+
+    #[test]
+    fn a_session_start_purges_the_points_at_and_after_its_step() {
+        let dir = TempDir::new("purge");
+        let mut crashed = EventWriter::create(&dir.0).unwrap();
+        crashed.session_start(0).unwrap();
+        for step in [0, 10, 20, 30] {
+            crashed.scalar("r", step, step as f64).unwrap();
+        }
+        crashed.flush().unwrap();
+        // The resumed session writes the later file (a later name sorts after).
+        let mut resumed = EventWriter::create(&dir.0).unwrap();
+        resumed.session_start(20).unwrap();
+        resumed.scalar("r", 20, -20.0).unwrap();
+        resumed.scalar("r", 40, -40.0).unwrap();
+        resumed.flush().unwrap();
+        assert_eq!(read_session_starts(resumed.path()).unwrap(), [20]);
+        let steps: Vec<(i64, f32)> =
+            read_run_scalars(&dir.0).unwrap().into_iter().map(|(_, s, v)| (s, v)).collect();
+        assert_eq!(steps, [(0, 0.0), (10, 10.0), (20, -20.0), (40, -40.0)]);
     }
 
     #[test]

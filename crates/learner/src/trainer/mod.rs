@@ -9,6 +9,7 @@
 //! rejects at the boundary.
 
 pub mod checkpoint;
+pub mod evaluation;
 mod publish;
 mod report;
 pub mod shared;
@@ -31,9 +32,10 @@ pub use summary::Summary;
 use summary::{summarize, write_summary};
 
 use crate::algorithm::{Algorithm, Intake, LearnMetrics, RolloutAge};
-use crate::config::TrainConfig;
+use crate::config::{SolveOn, TrainConfig};
 use crate::error::{LearnerError, Result};
 use crate::telemetry::prometheus as prom;
+use evaluation::Evaluator;
 
 /// Whether the run goes on after a rollout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +71,8 @@ pub struct Trainer {
     /// Version of the newest weights that differ from the ones before (an update happened).
     last_update_version: u64,
     metrics: LearnMetrics,
+    /// Periodic evaluation, when `[eval]` asks for it.
+    eval: Option<Evaluator>,
 }
 
 impl Trainer {
@@ -81,8 +85,8 @@ impl Trainer {
         run_dir: PathBuf,
     ) -> Result<Self> {
         let config_toml = cfg.to_toml()?;
-        let mut reporter = Reporter::new(&run_dir)?;
-        reporter.last_steps = shared.state().env_steps;
+        let reporter = Reporter::new(&run_dir, shared.state().env_steps)?;
+        let eval = Evaluator::new(&cfg, &run_dir, &config_toml)?;
         let last_update_version = shared.weights_version.load(Ordering::Acquire);
         Ok(Self {
             algo,
@@ -96,6 +100,7 @@ impl Trainer {
             boundary: None,
             last_update_version,
             metrics: LearnMetrics::default(),
+            eval,
         })
     }
 
@@ -147,13 +152,15 @@ impl Trainer {
                 }
                 metrics::histogram!(prom::ROLLOUT_POLICY_LAG.name).record(lag as f64);
                 let threshold = self.cfg.solve_threshold();
+                let judges = self.cfg.eval.solve_on == SolveOn::Train;
                 let seconds = shared.wall_seconds();
                 let mut st = shared.state();
                 st.env_steps += steps;
                 st.rollouts_trained += 1;
                 let now = st.env_steps;
-                for (ret, _) in episodes {
-                    if st.record_episode(ret, threshold, now, seconds) {
+                for (ret, len) in episodes {
+                    self.reporter.episode(seconds, now, ret, len);
+                    if st.record_training_episode(ret, threshold, now, seconds, judges) {
                         tracing::info!(
                             env_steps = now,
                             seconds,
@@ -209,6 +216,7 @@ impl Trainer {
         if self.algo.at_boundary() {
             self.boundary = None;
         }
+        self.evaluate(env_steps)?;
         let dt = self.reporter.last_time.elapsed().as_secs_f64();
         if dt >= 1.0 || done {
             report(&mut self.reporter, &shared, &self.metrics, env_steps, updates, dt, queue_len);
@@ -225,6 +233,43 @@ impl Trainer {
             return Ok(Progress::BudgetReached);
         }
         Ok(Progress::Running)
+    }
+
+    /// Starts an evaluation when one is due at `env_steps`, and records the finished ones (a
+    /// deterministic run waits for its own, so that what it records never depends on timing).
+    fn evaluate(&mut self, env_steps: u64) -> Result<()> {
+        let Some(ev) = &mut self.eval else { return Ok(()) };
+        let shared = self.shared.clone();
+        let mut state = shared.state().eval.clone();
+        let due = ev.due(&state, env_steps);
+        if due {
+            let weights = self.algo.actor_weights()?;
+            ev.submit(&mut state, env_steps, shared.wall_seconds(), weights);
+        }
+        let recorded = ev.collect(&mut state, due && self.cfg.learner.deterministic)?;
+        self.record_evaluations(state, &recorded);
+        Ok(())
+    }
+
+    fn record_evaluations(&mut self, state: state::EvalState, recorded: &[evaluation::Recorded]) {
+        let threshold = self.cfg.solve_threshold();
+        let mut st = self.shared.state();
+        st.eval = state;
+        for r in recorded {
+            self.reporter.scalar("eval/mean_return", r.env_steps, r.mean);
+            self.reporter.scalar("eval/std_return", r.env_steps, r.std);
+            if self.cfg.eval.solve_on == SolveOn::Eval
+                && st.solved_at_env_steps.is_none()
+                && r.mean >= threshold
+            {
+                st.solved_at_env_steps = Some(r.env_steps);
+                st.solved_at_seconds = Some(r.seconds);
+                tracing::info!(
+                    env_steps = r.env_steps,
+                    "solved: an evaluation's mean return reached {threshold}"
+                );
+            }
+        }
     }
 
     /// A checkpoint as of the last boundary.
@@ -255,7 +300,15 @@ impl Trainer {
     }
 
     /// The final checkpoint (as of the last boundary) and `summary.json`.
-    pub fn finish(self) -> Result<Summary> {
+    pub fn finish(mut self) -> Result<Summary> {
+        if let Some(ev) = &mut self.eval {
+            let mut state = self.shared.state().eval.clone();
+            let recorded = ev.collect(&mut state, true)?;
+            self.record_evaluations(state, &recorded);
+            if let Some(b) = &mut self.boundary {
+                b.state.eval = self.shared.state().eval.clone();
+            }
+        }
         self.save()?;
         let summary = summarize(&self.shared);
         write_summary(&self.run_dir, &summary)?;

@@ -42,17 +42,50 @@ pub struct RunState {
     pub rollouts_trained: u64,
     /// Rejected or dropped rollouts by reason.
     pub rejected: BTreeMap<String, u64>,
+    /// Periodic evaluation's progress (`[eval]`).
+    #[serde(default)]
+    pub eval: EvalState,
+}
+
+/// Where periodic evaluation stands: checkpointed, so a resumed run neither repeats nor skips
+/// an evaluation and keeps its best.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct EvalState {
+    /// Evaluations started.
+    pub evaluations: u64,
+    /// The env steps at which the next one starts (0: at the first multiple of the interval).
+    pub next_at_env_steps: u64,
+    /// The newest finished evaluation: the env steps of the weights it evaluated …
+    pub last_env_steps: Option<u64>,
+    /// … and its mean return.
+    pub last_mean_return: Option<f64>,
+    /// The best mean return so far (its policy is in `checkpoints/best/`).
+    pub best_mean_return: Option<f64>,
 }
 
 impl RunState {
     /// Records a completed episode; returns true when this one made the run solved.
     pub fn record_episode(&mut self, ret: f64, threshold: f64, env_steps: u64, seconds: f64) -> bool {
+        self.record_training_episode(ret, threshold, env_steps, seconds, true)
+    }
+
+    /// Records a completed episode; with `judges` false (the run is solved on evaluations) it
+    /// counts but cannot make the run solved. Returns true when this one made it solved.
+    pub fn record_training_episode(
+        &mut self,
+        ret: f64,
+        threshold: f64,
+        env_steps: u64,
+        seconds: f64,
+        judges: bool,
+    ) -> bool {
         self.episodes += 1;
         self.recent_returns.push_back(ret);
         while self.recent_returns.len() > RECENT_EPISODES {
             self.recent_returns.pop_front();
         }
-        let newly = self.solved_at_env_steps.is_none()
+        let newly = judges
+            && self.solved_at_env_steps.is_none()
             && self.recent_returns.len() == RECENT_EPISODES
             && self.mean_recent_return() >= threshold;
         if newly {

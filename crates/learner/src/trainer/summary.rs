@@ -25,7 +25,8 @@ pub struct Summary {
     pub wall_seconds: f64,
     /// `env_steps / wall_seconds`.
     pub sps: f64,
-    /// Whether the mean of 20 training returns reached the threshold.
+    /// Whether the mean of 20 training returns (or, with `eval.solve_on = "eval"`, an
+    /// evaluation's mean return) reached the threshold.
     pub solved: bool,
     /// When it first did, in environment steps.
     pub solved_at_env_steps: Option<u64>,
@@ -42,6 +43,12 @@ pub struct Summary {
     pub rollouts_trained: u64,
     /// Rejected or dropped rollouts by reason.
     pub rejected: std::collections::BTreeMap<String, u64>,
+    /// The newest periodic evaluation's mean return (`[eval]`).
+    #[serde(default)]
+    pub final_eval_return: Option<f64>,
+    /// The best periodic evaluation's mean return (its policy: `checkpoints/best/`).
+    #[serde(default)]
+    pub best_eval_return: Option<f64>,
 }
 
 pub(super) fn write_summary(run_dir: &Path, summary: &Summary) -> Result<()> {
@@ -70,5 +77,7 @@ pub(super) fn summarize(shared: &Shared) -> Summary {
         rollouts_accepted: st.rollouts_accepted,
         rollouts_trained: st.rollouts_trained,
         rejected: st.rejected.clone(),
+        final_eval_return: st.eval.last_mean_return,
+        best_eval_return: st.eval.best_mean_return,
     }
 }

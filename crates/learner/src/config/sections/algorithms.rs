@@ -7,7 +7,7 @@ use crate::config::ActorsConfig;
 use crate::config::check::{Check, MAX_LAYER_WIDTH, left_open, widths_in_range};
 
 /// Which optimiser.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum OptimizerName {
     /// Adam (ε = `adam_eps`).
@@ -17,7 +17,7 @@ pub enum OptimizerName {
 }
 
 /// How the learning rate changes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ScheduleName {
     /// Constant.
@@ -27,7 +27,7 @@ pub enum ScheduleName {
 }
 
 /// IMPALA (Espeholt et al. 2018) hyperparameters.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImpalaConfig {
     /// Discount γ.
@@ -108,7 +108,7 @@ impl ImpalaConfig {
 }
 
 /// How PPO treats rollouts of older policies.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PpoMode {
     /// On-policy: every iteration trains only on rollouts of the newest weights; older ones
@@ -122,7 +122,7 @@ pub enum PpoMode {
 }
 
 /// PPO (Schulman et al. 2017) hyperparameters; defaults are CleanRL's `ppo.py`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
     /// Sync or async (APPO).
@@ -219,7 +219,7 @@ impl PpoConfig {
 }
 
 /// DQN-family hyperparameters (Ape-X style: Horgan et al. 2018).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DqnConfig {
     /// Discount γ.
@@ -300,7 +300,7 @@ impl DqnConfig {
 
 /// SAC hyperparameters (Haarnoja et al. 2018); defaults are CleanRL's
 /// `sac_continuous_action.py`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
     /// Discount γ.
@@ -329,6 +329,7 @@ pub struct SacConfig {
     pub max_grad_norm: Option<f64>,
     /// The actors' exploration noise: "white" (independent per step, SAC's paper) or "pink"
     /// (1/f, correlated over time; Eberhard et al. 2023), which also drives the random warm-up.
+    #[schemars(with = "serde_json::Value")]
     pub action_noise: herd_core::noise::ActionNoise,
 }
 

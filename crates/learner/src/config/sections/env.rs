@@ -14,16 +14,18 @@ use crate::config::check::Check;
 pub const MAX_MLP_INPUTS: usize = 65_536;
 
 /// The environment (`[env]`).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvConfig {
     /// Observation space, e.g. `{ kind = "box", low = -1.0, high = 1.0, shape = [4] }` or
     /// `{ kind = "discrete", n = 16 }` (one-hot for the policy). Required for non-built-in ids.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schemars(with = "Option<serde_json::Value>")]
     pub observation_space: Option<Space>,
     /// Action space: `{ kind = "discrete", n = 2 }` or a one-dimensional box. Required for
     /// non-built-in ids.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schemars(with = "Option<serde_json::Value>")]
     pub action_space: Option<Space>,
     /// Episodes are truncated after this many steps (the actor's environment applies it; the
     /// learner uses it for evaluation and reports).
@@ -38,8 +40,10 @@ pub struct EnvConfig {
     pub imports: Vec<String>,
     /// `gym:` ids: keyword arguments of `gymnasium.make` or of the entry point.
     #[serde(skip_serializing_if = "toml::Table::is_empty")]
+    #[schemars(with = "serde_json::Map<String, serde_json::Value>")]
     pub kwargs: toml::Table,
     /// `gym:` ids: `"sync"` (SyncVectorEnv, default) or `"async"` (AsyncVectorEnv).
+    #[schemars(with = "String")]
     pub vectorization: Vectorization,
 }
 

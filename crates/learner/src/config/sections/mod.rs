@@ -8,7 +8,10 @@ mod run;
 
 pub use algorithms::{DqnConfig, ImpalaConfig, OptimizerName, PpoConfig, PpoMode, SacConfig, ScheduleName};
 pub use env::{EnvConfig, MAX_MLP_INPUTS};
-pub use run::{ActivationName, ActorsConfig, LearnerConfig, PolicyConfig, ReplayConfig, ServerConfig};
+pub use run::{
+    ActivationName, ActorsConfig, EvalConfig, LearnerConfig, PolicyConfig, ReplayConfig, ServerConfig,
+    SolveOn,
+};
 
 #[cfg(test)]
 mod tests {

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::check::{Check, left_open};
 
 /// Actors.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorsConfig {
     /// Actor processes `herd train` starts (separate machines start their own).
@@ -38,7 +38,7 @@ impl ActorsConfig {
 }
 
 /// Nonlinearity of the hidden layers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ActivationName {
     /// Hyperbolic tangent (CleanRL's PPO).
@@ -48,7 +48,7 @@ pub enum ActivationName {
 }
 
 /// The actor-critic network.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicyConfig {
     /// Hidden layer widths (CleanRL: `[64, 64]`).
@@ -79,7 +79,7 @@ impl PolicyConfig {
 }
 
 /// The replay buffer of dqn and sac (Schaul et al. 2016 for prioritised replay).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReplayConfig {
     /// Transitions kept (the oldest are overwritten).
@@ -130,8 +130,85 @@ impl ReplayConfig {
     }
 }
 
+/// Which returns decide that a run is solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SolveOn {
+    /// The mean of the last 20 training episodes reaches the threshold.
+    #[default]
+    Train,
+    /// A periodic evaluation's mean return reaches it (needs `eval.every_env_steps`).
+    Eval,
+}
+
+/// Periodic evaluation (`[eval]`): episodes of the current policy on environments of their
+/// own, run by the learner on a thread of its own (built-in environments), written to
+/// `eval.csv`, TensorBoard (`eval/mean_return`) and `Status`; the best policy is kept in
+/// `checkpoints/best/` (SB3's `EvalCallback`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate every this many environment steps (0: never).
+    pub every_env_steps: u64,
+    /// Episodes per evaluation (environment i seeded `seed + i`).
+    pub episodes: u32,
+    /// The policy's mode (argmax, mean) rather than samples from it (a Q-network is greedy
+    /// either way).
+    pub deterministic: bool,
+    /// Seed of the evaluation environments (default: the run's seed + 1 000 000, so they never
+    /// share a seed with a training environment).
+    pub seed: Option<u64>,
+    /// Which returns make the run solved: `"train"` (20 training episodes) or `"eval"`.
+    pub solve_on: SolveOn,
+    /// Also write every n-th evaluation's first episode as a GIF to `videos/` (0: none).
+    pub video_every: u32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every_env_steps: 0,
+            episodes: 10,
+            deterministic: true,
+            seed: None,
+            solve_on: SolveOn::Train,
+            video_every: 0,
+        }
+    }
+}
+
+impl EvalConfig {
+    /// Checks every key against its range, and that the learner can build `env_id`.
+    pub(crate) fn check(&self, c: &mut Check, env_id: &str) {
+        c.range("episodes", self.episodes, 1..=10_000);
+        if self.every_env_steps > 0 {
+            c.require(
+                herd_core::env::EnvInfo::builtin(env_id).is_ok(),
+                "every_env_steps",
+                self.every_env_steps,
+                format_args!(
+                    "0 for {env_id}: evaluation runs in the learner, which builds herd's built-in \
+                     environments only (`herd env list`)"
+                ),
+            );
+        }
+        c.require(
+            self.solve_on == SolveOn::Train || self.every_env_steps > 0,
+            "solve_on",
+            "\"eval\"",
+            "\"train\" unless every_env_steps > 0",
+        );
+        c.require(
+            self.video_every == 0 || herd_render::canvas(env_id).is_some(),
+            "video_every",
+            self.video_every,
+            format_args!("0 for {env_id}: herd draws frames of the built-in environments only"),
+        );
+    }
+}
+
 /// The learner's queue, weights and checkpoints.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     /// Validated rollouts waiting for the trainer; when full, actors wait (backpressure).
@@ -173,7 +250,7 @@ impl LearnerConfig {
 }
 
 /// The gRPC server.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ServerConfig {
     /// Largest accepted message, bytes; larger rollouts are refused with OUT_OF_RANGE.
@@ -192,6 +269,10 @@ pub struct ServerConfig {
     /// Address (`host:port`; the first address it resolves to) of the Prometheus `/metrics`
     /// endpoint (none: not served, and nothing is recorded).
     pub metrics_listen: Option<String>,
+    /// On SIGTERM/SIGINT, seconds during which the health service answers NOT_SERVING while
+    /// calls are still taken, before the server stops (so probes and load balancers see the
+    /// learner leave); in [0, 60].
+    pub shutdown_grace_seconds: f64,
 }
 
 impl Default for ServerConfig {
@@ -204,6 +285,7 @@ impl Default for ServerConfig {
             tls_cert: None,
             tls_key: None,
             metrics_listen: None,
+            shutdown_grace_seconds: 0.5,
         }
     }
 }
@@ -220,6 +302,12 @@ impl ServerConfig {
         );
         c.positive("keepalive_interval_seconds", self.keepalive_interval_seconds);
         c.positive("keepalive_timeout_seconds", self.keepalive_timeout_seconds);
+        c.require(
+            (0.0..=60.0).contains(&self.shutdown_grace_seconds),
+            "shutdown_grace_seconds",
+            self.shutdown_grace_seconds,
+            "in [0, 60]",
+        );
         c.require(
             self.tls_cert.is_some() == self.tls_key.is_some(),
             "tls_cert/tls_key",
