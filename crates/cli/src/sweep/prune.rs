@@ -14,7 +14,7 @@ pub(crate) fn running_average(curve: &Curve, step: f64) -> Option<f64> {
 /// Whether the median rule stops `candidate` at `step`, given the completed runs' curves;
 /// never with fewer than `min_completed` completed runs that reached `step`.
 pub(crate) fn median_rule(candidate: &Curve, completed: &[&Curve], step: f64, min_completed: usize) -> bool {
-    let mut averages: Vec<f64> = completed
+    let averages: Vec<f64> = completed
         .iter()
         .filter(|c| c.x.last().is_some_and(|&x| x >= step))
         .filter_map(|c| running_average(c, step))
@@ -24,10 +24,7 @@ pub(crate) fn median_rule(candidate: &Curve, completed: &[&Curve], step: f64, mi
     }
     let n = candidate.x.partition_point(|&x| x <= step);
     let Some(best) = candidate.y[..n].iter().copied().reduce(f64::max) else { return false };
-    averages.sort_by(f64::total_cmp);
-    let m = averages.len();
-    let median = if m % 2 == 1 { averages[m / 2] } else { 0.5 * (averages[m / 2 - 1] + averages[m / 2]) };
-    best < median
+    crate::bench::stats::median(&averages).is_some_and(|median| best < median)
 }
 
 #[cfg(test)]

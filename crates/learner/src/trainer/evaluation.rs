@@ -120,6 +120,11 @@ impl Evaluator {
         }))
     }
 
+    /// Whether evaluations are running (results may be waiting).
+    pub(crate) fn in_flight(&self) -> bool {
+        self.in_flight > 0
+    }
+
     /// Whether an evaluation is due at `env_steps`.
     pub(crate) fn due(&self, state: &EvalState, env_steps: u64) -> bool {
         env_steps >= self.next_at(state)

@@ -240,6 +240,12 @@ impl Trainer {
     fn evaluate(&mut self, env_steps: u64) -> Result<()> {
         let Some(ev) = &mut self.eval else { return Ok(()) };
         let shared = self.shared.clone();
+        let next = shared.state().eval.next_at_env_steps;
+        // The per-rollout path: nothing to do (no lock of the state beyond this read, no copy)
+        // while no evaluation is due and none is running.
+        if !ev.in_flight() && env_steps < next.max(1) && next != 0 {
+            return Ok(());
+        }
         let mut state = shared.state().eval.clone();
         let due = ev.due(&state, env_steps);
         if due {
