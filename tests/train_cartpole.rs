@@ -71,7 +71,9 @@ fn running(pid: u32) -> bool {
 fn sigterm_to_herd_train_stops_the_learner_and_the_actors() {
     let dir = temp_dir("train-sigterm");
     let run = dir.join("run");
-    let cfg = config(&dir, "total_env_steps = 1000000000\n");
+    // A learning rate that cannot learn: the run stays unsolved whenever the signal comes
+    // (the preset solves CartPole in under two seconds, before metrics.csv may have 3 lines).
+    let cfg = config(&dir, "total_env_steps = 1000000000\n[impala]\nlr = 1e-12\n");
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_herd"))
         .args(["train", cfg.to_str().unwrap(), "--quiet", "--run-dir", run.to_str().unwrap()])
         .stdout(std::process::Stdio::null())
