@@ -174,7 +174,9 @@ pub(crate) fn stepping_loop(
         } else {
             Vec::new()
         };
-        if !out.send(rollout_to_wire(&r, &join.run_id, o)) {
+        let mut wire = rollout_to_wire(&r, &join.run_id, o);
+        wire.session.clone_from(&join.session);
+        if !out.send(wire) {
             return Ok(());
         }
         sent_this_version += 1;

@@ -56,7 +56,7 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             "mean_return_last20": if s.mean_return_last20.is_finite() { serde_json::json!(s.mean_return_last20) } else { serde_json::Value::Null },
             "episodes": s.episodes, "queue_depth": s.queue_depth, "wall_seconds": s.wall_seconds, "finished": s.finished,
             "eval_mean_return": finite(s.eval_mean_return), "eval_env_steps": s.eval_env_steps,
-            "best_eval_return": finite(s.best_eval_return),
+            "best_eval_return": finite(s.best_eval_return), "unauthenticated_calls": s.unauthenticated_calls,
         });
         println!("{v}");
     } else {
@@ -88,6 +88,9 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             s.rollouts_trained,
             s.rejected.iter().map(|r| (&r.reason, r.count)).collect::<Vec<_>>()
         );
+        if s.unauthenticated_calls > 0 {
+            println!("  calls refused for a missing or wrong token {}", s.unauthenticated_calls);
+        }
     }
     Ok(())
 }

@@ -15,7 +15,9 @@ use tonic::transport::{Identity, Server, ServerTlsConfig};
 
 use crate::config::TrainConfig;
 use crate::error::{LearnerError, Result, io_err};
-use crate::server::{JoinTemplate, LearnerService};
+use crate::server::connections::ConnectionLimits;
+use crate::server::inflight::{InflightBudget, InflightLayer};
+use crate::server::{JoinTemplate, LearnerService, StreamLimits};
 pub use crate::trainer::Summary;
 use crate::trainer::checkpoint;
 use crate::trainer::state::RunState;
@@ -117,13 +119,34 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         b: cfg.actors.num_envs as usize,
         obs_dim: architecture.obs_dim(),
         action_space: architecture.action_space(),
+        observation_bounds: RolloutShape::observation_bounds(&cfg.env_info().observation_space),
     };
+    let listener = tokio::net::TcpListener::bind(opts.listen)
+        .await
+        .map_err(|e| LearnerError::Transport(format!("bind {}: {e}", opts.listen)))?;
+    let addr = listener.local_addr().map_err(|e| LearnerError::Transport(e.to_string()))?;
+    let srv = &cfg.server;
+    let handshake_timeout = Duration::from_secs_f64(srv.handshake_timeout_seconds);
+    let (incoming, connections) = crate::server::connections::incoming(
+        listener,
+        ConnectionLimits { max_connections: srv.max_connections as usize, handshake_timeout },
+    );
+    let inflight = Arc::new(InflightBudget::new(srv.max_inflight_bytes, srv.max_message_bytes));
     let service = LearnerService {
         shared: shared.clone(),
         queue: queue_tx,
         weights: weights_rx,
         template: Arc::new(template),
         shape: Arc::new(shape),
+        reject_log: Default::default(),
+        sessions: Default::default(),
+        limits: Arc::new(StreamLimits::new(
+            srv.max_rollout_streams as usize,
+            Duration::from_secs_f64(srv.first_rollout_timeout_seconds),
+            Duration::from_secs_f64(srv.idle_stream_timeout_seconds),
+        )),
+        connections: Some(connections),
+        inflight: Some(inflight.clone()),
     };
 
     let token = match &cfg.server.auth_token_env {
@@ -140,7 +163,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         .max_encoding_message_size(max.max(64 << 20));
     let on_reject = {
         let shared = shared.clone();
-        move || shared.server_counts().reject("unauthenticated")
+        move || shared.server_counts().unauthenticated_calls += 1
     };
     let grpc = tonic::service::interceptor::InterceptedService::new(
         grpc,
@@ -156,19 +179,19 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         .build_v1()
         .map_err(|e| LearnerError::Transport(format!("gRPC reflection: {e}")))?;
 
-    let listener = tokio::net::TcpListener::bind(opts.listen)
-        .await
-        .map_err(|e| LearnerError::Transport(format!("bind {}: {e}", opts.listen)))?;
-    let addr = listener.local_addr().map_err(|e| LearnerError::Transport(e.to_string()))?;
-
     let mut server = Server::builder()
+        .max_concurrent_streams(srv.max_streams_per_connection)
         .http2_keepalive_interval(Some(Duration::from_secs_f64(cfg.server.keepalive_interval_seconds)))
         .http2_keepalive_timeout(Some(Duration::from_secs_f64(cfg.server.keepalive_timeout_seconds)));
     if let (Some(cert), Some(key)) = (&cfg.server.tls_cert, &cfg.server.tls_key) {
         let cert_pem = std::fs::read(cert).map_err(io_err(cert))?;
         let key_pem = std::fs::read(key).map_err(io_err(key))?;
         server = server
-            .tls_config(ServerTlsConfig::new().identity(Identity::from_pem(cert_pem, key_pem)))
+            .tls_config(
+                ServerTlsConfig::new()
+                    .identity(Identity::from_pem(cert_pem, key_pem))
+                    .timeout(handshake_timeout),
+            )
             .map_err(|e| LearnerError::Transport(format!("TLS: {e}")))?;
     }
 
@@ -221,8 +244,8 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     };
     on_listening(addr);
     tracing::info!(%addr, run_id = %run_id, "learner listening");
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
     let serving = server
+        .layer(InflightLayer(inflight))
         .add_service(health)
         .add_service(reflection)
         .add_service(grpc)

@@ -25,6 +25,8 @@ struct Served {
     client: herd_wire::Client,
     queue: mpsc::Receiver<herd_core::rollout::Rollout>,
     shared: Arc<Shared>,
+    /// The session of actor 0, which the rollouts below claim to be.
+    secret: String,
     _publisher: Publisher,
 }
 
@@ -54,6 +56,9 @@ async fn serve() -> Served {
         b: B,
         obs_dim: 4,
         action_space: Space::Discrete { n: 2 },
+        observation_bounds: RolloutShape::observation_bounds(
+            &herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap().observation_space,
+        ),
     };
     let service = LearnerService {
         shared: shared.clone(),
@@ -61,7 +66,13 @@ async fn serve() -> Served {
         weights,
         template: Arc::new(template),
         shape: Arc::new(shape),
+        reject_log: Default::default(),
+        sessions: Default::default(),
+        limits: Default::default(),
+        connections: None,
+        inflight: None,
     };
+    let secret = service.sessions.issue(0);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     tokio::spawn(
@@ -72,16 +83,16 @@ async fn serve() -> Served {
     let client = herd_wire::connect(&ConnectOptions { url: format!("http://{addr}"), ..Default::default() })
         .await
         .unwrap();
-    Served { client, queue, shared, _publisher: publisher }
+    Served { client, queue, shared, secret, _publisher: publisher }
 }
 
-fn wire_rollout(seq: u64, version: u64) -> pb::Rollout {
+fn wire_rollout(session: &str, seq: u64, version: u64) -> pb::Rollout {
     let mut venv = VecEnv::make("CartPole-v1", B, 3 + seq, 1).unwrap();
     let mut rng = HerdRng::seed_from_u64(seq);
     let mut r = random_rollout(&mut venv, T, &mut rng, seq).unwrap();
     r.policy_version = version;
     r.behaviour_logits = vec![0.0; T * B * 2];
-    rollout_to_wire(&r, "run-1", 4)
+    pb::Rollout { session: session.into(), ..rollout_to_wire(&r, "run-1", 4) }
 }
 
 /// Sends `msgs` on one stream and collects what comes back until the stream ends.
@@ -123,15 +134,26 @@ async fn join_answers_the_run_and_counts_the_actor() {
 #[tokio::test]
 async fn valid_rollouts_are_enqueued_and_stale_ones_acked_as_dropped() {
     let mut s = serve().await;
-    let acks = stream(&mut s.client, vec![wire_rollout(0, 5), wire_rollout(1, 1), wire_rollout(2, 4)]).await;
+    let acks = stream(
+        &mut s.client,
+        vec![wire_rollout(&s.secret, 0, 5), wire_rollout(&s.secret, 1, 1), wire_rollout(&s.secret, 2, 4)],
+    )
+    .await;
     let acks: Vec<pb::RolloutAck> = acks.into_iter().map(Result::unwrap).collect();
     assert_eq!(acks.len(), 3);
     assert!(acks[0].accepted && acks[0].sequence == 0);
     assert!(!acks[1].accepted && acks[1].reason == "stale", "5 − 1 > max_policy_lag 3: {:?}", acks[1]);
     assert!(acks[2].accepted);
+    // `queue_depth` is what waits in the queue now.
+    let depth = |s: &mut Served| {
+        let mut c = s.client.clone();
+        async move { c.status(pb::StatusRequest {}).await.unwrap().into_inner().queue_depth }
+    };
+    assert_eq!(depth(&mut s).await, 2);
     let first = s.queue.recv().await.unwrap();
     assert_eq!((first.sequence, first.policy_version, first.t, first.b), (0, 5, T, B));
     assert_eq!(s.queue.recv().await.unwrap().sequence, 2);
+    assert_eq!(depth(&mut s).await, 0);
     let st = s.shared.snapshot();
     assert_eq!(st.rollouts_accepted, 2);
     assert_eq!(st.rejected.get("stale"), Some(&1));
@@ -140,20 +162,20 @@ async fn valid_rollouts_are_enqueued_and_stale_ones_acked_as_dropped() {
 #[tokio::test]
 async fn a_malformed_or_future_rollout_ends_the_stream_with_invalid_argument() {
     let mut s = serve().await;
-    let mut nan = wire_rollout(0, 5);
+    let mut nan = wire_rollout(&s.secret, 0, 5);
     nan.rewards.as_mut().unwrap().data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
-    let out = stream(&mut s.client, vec![nan, wire_rollout(1, 5)]).await;
+    let out = stream(&mut s.client, vec![nan, wire_rollout(&s.secret, 1, 5)]).await;
     assert_eq!(out.len(), 1, "nothing is read after the bad message");
     let e = out[0].as_ref().unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("non_finite") && e.message().contains("rewards"), "{}", e.message());
 
-    let out = stream(&mut s.client, vec![wire_rollout(2, 6)]).await;
+    let out = stream(&mut s.client, vec![wire_rollout(&s.secret, 2, 6)]).await;
     let e = out[0].as_ref().unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
     assert!(e.message().contains("newer than the learner's 5"), "{}", e.message());
 
-    let mut wrong_run = wire_rollout(3, 5);
+    let mut wrong_run = wire_rollout(&s.secret, 3, 5);
     wrong_run.run_id = "another".into();
     let out = stream(&mut s.client, vec![wrong_run]).await;
     assert_eq!(out[0].as_ref().unwrap_err().code(), tonic::Code::FailedPrecondition);
@@ -164,4 +186,29 @@ async fn a_malformed_or_future_rollout_ends_the_stream_with_invalid_argument() {
         assert_eq!(st.rejected.get(reason), Some(&1), "{reason}: {:?}", st.rejected);
     }
     assert!(s.queue.try_recv().is_err(), "nothing reached the trainer");
+}
+
+#[tokio::test]
+async fn rollouts_need_their_session_and_replays_are_not_trained() {
+    let mut s = serve().await;
+    let out = stream(&mut s.client, vec![wire_rollout(&"0".repeat(32), 0, 5)]).await;
+    assert_eq!(out[0].as_ref().unwrap_err().code(), tonic::Code::FailedPrecondition);
+    let stranger = pb::Rollout { actor_id: 42, ..wire_rollout(&s.secret, 0, 5) };
+    let out = stream(&mut s.client, vec![stranger]).await;
+    let e = out[0].as_ref().unwrap_err();
+    assert!(e.code() == tonic::Code::FailedPrecondition && e.message().contains("join again"), "{e}");
+    // The same rollout twice, then a jump of two.
+    let r = wire_rollout(&s.secret, 0, 5);
+    let acks = stream(&mut s.client, vec![r.clone(), r, wire_rollout(&s.secret, 3, 5)]).await;
+    let acks: Vec<pb::RolloutAck> = acks.into_iter().map(Result::unwrap).collect();
+    assert!(acks[0].accepted && !acks[1].accepted && acks[2].accepted, "{acks:?}");
+    assert_eq!(acks[1].reason, "duplicate");
+    assert_eq!(s.queue.recv().await.unwrap().sequence, 0);
+    assert_eq!(s.queue.recv().await.unwrap().sequence, 3);
+    assert!(s.queue.try_recv().is_err(), "the duplicate was not queued");
+    let st = s.shared.snapshot();
+    for reason in ["wrong_session", "unknown_session", "duplicate"] {
+        assert_eq!(st.rejected.get(reason), Some(&1), "{reason}: {:?}", st.rejected);
+    }
+    assert_eq!(s.shared.server_counts().sequence_gaps, 2);
 }

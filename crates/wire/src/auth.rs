@@ -19,17 +19,23 @@ pub fn bearer_interceptor(
     }
 }
 
-/// Whether the metadata carries `authorization: Bearer <token>`.
+/// Whether the metadata carries `authorization: Bearer <token>`, exactly once: a call with two
+/// `authorization` entries is refused whatever they hold (proxies and servers disagree on which
+/// one counts).
 pub fn bearer_matches(metadata: &tonic::metadata::MetadataMap, token: &str) -> bool {
-    metadata
-        .get("authorization")
+    let mut all = metadata.get_all("authorization").iter();
+    let (first, second) = (all.next(), all.next());
+    if second.is_some() {
+        return false;
+    }
+    first
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
         .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()))
 }
 
 /// Compares without an early exit, so the time taken does not reveal the matching prefix.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
@@ -47,5 +53,8 @@ mod tests {
         assert!(!bearer_matches(&md, "s3cret!"));
         md.insert("authorization", "s3cret".parse().unwrap_or_else(|_| unreachable!()));
         assert!(!bearer_matches(&md, "s3cret"), "the Bearer prefix is required");
+        md.insert("authorization", "Bearer s3cret".parse().unwrap_or_else(|_| unreachable!()));
+        md.append("authorization", "Bearer s3cret".parse().unwrap_or_else(|_| unreachable!()));
+        assert!(!bearer_matches(&md, "s3cret"), "two authorization entries are refused");
     }
 }

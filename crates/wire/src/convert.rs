@@ -308,6 +308,8 @@ pub fn rollout_to_wire(r: &Rollout, run_id: &str, obs_dim: usize) -> pb::Rollout
             .map(|&(ret, len)| pb::Episode { episode_return: ret, length: len })
             .collect(),
         actor_state: r.actor_state.clone(),
+        // The session is the sender's, not the rollout's: the actor sets it.
+        session: String::new(),
     }
 }
 
@@ -415,7 +417,25 @@ mod tests {
             b: 1,
             obs_dim: 4,
             action_space: Space::Discrete { n: 2 },
+            observation_bounds: None,
         };
-        assert_eq!(shape.validate(w).unwrap(), r, "validate inverts rollout_to_wire");
+        assert_eq!(shape.validate(w.clone()).unwrap(), r, "validate inverts rollout_to_wire");
+        // Observations (the final ones too) must lie in the observation space's bounds.
+        let bounded = |hi: f32| crate::RolloutShape {
+            observation_bounds: crate::RolloutShape::observation_bounds(&Space::Box {
+                low: vec![-1.0, f32::NEG_INFINITY, -1.0, -1.0],
+                high: vec![1.0, f32::INFINITY, hi, 1.0],
+                shape: vec![4],
+            }),
+            ..shape.clone()
+        };
+        assert!(bounded(1.0).validate(w.clone()).is_ok());
+        let e = bounded(0.4).validate(w).unwrap_err();
+        assert_eq!((e.code, e.reason), (tonic::Code::InvalidArgument, "observation_out_of_bounds"));
+        assert!(e.message.contains("truncated_final_observations: element 2 is 0.5"), "{}", e.message);
+        assert_eq!(
+            crate::RolloutShape::observation_bounds(&Space::uniform_box(f32::NEG_INFINITY, f32::INFINITY, 4)),
+            None
+        );
     }
 }

@@ -10,7 +10,8 @@
 //! - [`connect`]: the one client connector (TLS, bearer-token interceptor) that the actor and
 //!   the command-line tools use; [`auth`]: the server's token check; [`signal`]: shutdown on
 //!   SIGTERM/SIGINT; [`logging`]: the binaries' one logging set-up; [`exit`]: how they end on
-//!   an error (one line, no backtrace).
+//!   an error (one line, no backtrace); [`untrusted`]: a client's strings made safe to log and
+//!   echo (escaped, truncated), and status messages capped.
 
 #[allow(missing_docs, clippy::all, missing_debug_implementations, unreachable_pub)]
 pub mod pb {
@@ -29,6 +30,7 @@ pub mod exit;
 pub mod logging;
 pub mod signal;
 pub mod tensor;
+pub mod untrusted;
 pub mod validate;
 
 pub use connect::{Client, ConnectOptions, connect};
@@ -37,4 +39,4 @@ pub use error::{Result, WireError};
 pub use validate::{Rejection, RolloutShape};
 
 /// The version of the protocol this build speaks; `Join` refuses any other.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;

@@ -1,6 +1,6 @@
 //! The one logging set-up of herd's binaries: `tracing` to stderr, filtered by `RUST_LOG`
 //! (default `info`), as text or as one JSON object per line (`HERD_LOG_FORMAT=json`, or
-//! `herd --log-format json`), for log collectors.
+//! `herd --log-format json`), for log collectors; coloured only where stderr is a terminal.
 
 use std::str::FromStr;
 
@@ -58,7 +58,10 @@ pub fn init() {
 /// Installs the subscriber in `format` (a second call does nothing).
 pub fn init_with(format: LogFormat) {
     let filter = || tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_writer(std::io::stderr);
+    // Colours only on a terminal (and not under NO_COLOR): a log file or a collector gets
+    // plain text, with no escape sequences in it.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr()) && std::env::var_os("NO_COLOR").is_none();
+    let builder = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(ansi);
     let _ = match format {
         LogFormat::Text => builder.with_env_filter(filter()).try_init(),
         LogFormat::Json => builder.json().with_env_filter(filter()).try_init(),

@@ -41,7 +41,10 @@ impl pb::Tensor {
         }
         let want: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
         if self.shape != want {
-            return Err(WireError::field(field, format!("shape is {:?}, expected {want:?}", self.shape)));
+            return Err(WireError::field(
+                field,
+                format!("shape is {}, expected {want:?}", crate::untrusted::shape(&self.shape)),
+            ));
         }
         let n: usize = shape.iter().product();
         if self.data.len() != n * elem_bytes {

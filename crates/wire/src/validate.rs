@@ -20,13 +20,13 @@ pub struct Rejection {
 }
 
 impl Rejection {
-    fn new(code: Code, reason: &'static str, message: impl Into<String>) -> Self {
+    pub(crate) fn new(code: Code, reason: &'static str, message: impl Into<String>) -> Self {
         Self { code, reason, message: message.into() }
     }
 
     /// As a gRPC status.
     pub fn status(&self) -> tonic::Status {
-        tonic::Status::new(self.code, format!("rollout rejected ({}): {}", self.reason, self.message))
+        crate::untrusted::status(self.code, format!("rollout rejected ({}): {}", self.reason, self.message))
     }
 }
 
@@ -43,6 +43,28 @@ pub struct RolloutShape {
     pub obs_dim: usize,
     /// The action space actions must lie in.
     pub action_space: Space,
+    /// The observation space's bounds, per component of the flat observation, where any is
+    /// finite (see [`RolloutShape::observation_bounds`]); observations outside are refused.
+    pub observation_bounds: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// Every component of `v` (rows of `low.len()`) within `[low, high]`.
+fn within(field: &str, v: &[f32], low: &[f32], high: &[f32]) -> Result<(), Rejection> {
+    let o = low.len().max(1);
+    match v.iter().enumerate().position(|(k, x)| !(low[k % o]..=high[k % o]).contains(x)) {
+        None => Ok(()),
+        Some(k) => Err(Rejection::new(
+            Code::InvalidArgument,
+            "observation_out_of_bounds",
+            format!(
+                "{field}: element {k} is {}, outside the observation space's [{}, {}] for component {}",
+                v[k],
+                low[k % o],
+                high[k % o],
+                k % o
+            ),
+        )),
+    }
 }
 
 fn malformed(e: crate::WireError) -> Rejection {
@@ -61,6 +83,18 @@ fn finite(field: &str, v: &[f32]) -> Result<(), Rejection> {
 }
 
 impl RolloutShape {
+    /// The bounds a `Box` observation space puts on the flat observation, where at least one
+    /// is finite; none for an unbounded box and for other spaces (a `Discrete` observation
+    /// travels one-hot).
+    pub fn observation_bounds(space: &Space) -> Option<(Vec<f32>, Vec<f32>)> {
+        match space {
+            Space::Box { low, high, .. } if low.iter().chain(high).any(|b| b.is_finite()) => {
+                Some((low.clone(), high.clone()))
+            }
+            _ => None,
+        }
+    }
+
     /// Validates a wire rollout against this run's shapes. It takes the message: each tensor is
     /// decoded once into the rollout's buffers, and the actor state moves over uncopied.
     pub fn validate(&self, r: pb::Rollout) -> Result<Rollout, Rejection> {
@@ -68,7 +102,11 @@ impl RolloutShape {
             return Err(Rejection::new(
                 Code::FailedPrecondition,
                 "wrong_run_id",
-                format!("run id {:?} is not this run's ({:?}); join again", r.run_id, self.run_id),
+                format!(
+                    "run id {} is not this run's ({:?}); join again",
+                    crate::untrusted::quoted(&r.run_id),
+                    self.run_id
+                ),
             ));
         }
         let (t, b, o) = (r.unroll_length as usize, r.num_envs as usize, self.obs_dim);
@@ -88,6 +126,11 @@ impl RolloutShape {
             .f32_into("observations", &[t + 1, b, o], &mut obs)
             .map_err(malformed)?;
         finite("observations", &obs)?;
+        if let Some((low, high)) = &self.observation_bounds
+            && low.len() == o
+        {
+            within("observations", &obs, low, high)?;
+        }
         let actions = match &self.action_space {
             Space::Discrete { n } => {
                 let mut a = Vec::new();
@@ -146,6 +189,11 @@ impl RolloutShape {
             }
         }
         finite("truncated_final_observations", &final_obs)?;
+        if let Some((low, high)) = &self.observation_bounds
+            && low.len() == o
+        {
+            within("truncated_final_observations", &final_obs, low, high)?;
+        }
         let mut episodes = Vec::with_capacity(r.episodes.len());
         for (i, e) in r.episodes.iter().enumerate() {
             if !e.episode_return.is_finite() || e.length == 0 {

@@ -12,7 +12,10 @@
 //!   transition ever crosses a reset, and a truncated episode can be bootstrapped);
 //! - `rewards`, `terminated`, `truncated` are those of the step just taken;
 //! - `completed_episodes` lists the episodes that ended on that step, with their undiscounted
-//!   float64 returns (as `RecordEpisodeStatistics` sums them) and lengths.
+//!   float64 returns (as `RecordEpisodeStatistics` sums them) and lengths: one record for each
+//!   environment whose `terminated` or `truncated` is set, in environment order, with the sum
+//!   of the rewards this vector env reported over the episode (the learner checks every claim
+//!   against the rewards it receives and refuses a rollout whose episodes do not add up).
 
 use crate::env::vec_env::{Actions, EpisodeRecord, VecEnv};
 use crate::{Env, HerdError, Result, Space};

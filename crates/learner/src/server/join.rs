@@ -1,7 +1,7 @@
 //! `Describe` and `Join`: an actor's first calls. `Describe` tells it the run's environment
 //! (so it can build it, and fail before joining if it cannot); `Join` checks the protocol
 //! version and that the actor's environment is the run's (id and both spaces), issues the
-//! actor id and answers with everything a stateless actor needs (shapes, seed, policy
+//! actor id with its session secret ([`super::sessions`]) and answers with everything a stateless actor needs (shapes, seed, policy
 //! architecture, the algorithm's [`ActorHints`], the deterministic resume state).
 
 use std::sync::atomic::Ordering;
@@ -9,9 +9,12 @@ use std::sync::atomic::Ordering;
 use herd_core::Space;
 use herd_core::env::EnvDescription;
 use herd_core::policy::PolicyArchitecture;
+use herd_wire::untrusted::{self, quoted};
 use herd_wire::{PROTOCOL_VERSION, pb};
 use tonic::Status;
 
+use super::reject_log::RejectLog;
+use super::sessions::Sessions;
 use crate::algorithm::ActorHints;
 use crate::trainer::Shared;
 
@@ -71,10 +74,14 @@ pub fn describe(
 fn check_env(env: &EnvDescription, req: &pb::JoinRequest) -> Result<(), Status> {
     let want = &env.info;
     if req.env_id != want.id {
-        return Err(Status::failed_precondition(format!(
-            "environment mismatch: the actor steps {:?}, this run trains {:?}",
-            req.env_id, want.id
-        )));
+        return Err(untrusted::status(
+            tonic::Code::FailedPrecondition,
+            format!(
+                "environment mismatch: the actor steps {}, this run trains {:?}",
+                quoted(&req.env_id),
+                want.id
+            ),
+        ));
     }
     for (role, given, expected) in [
         ("observation", &req.observation_space, &want.observation_space),
@@ -86,13 +93,18 @@ fn check_env(env: &EnvDescription, req: &pb::JoinRequest) -> Result<(), Status> 
                 Status::invalid_argument(format!("join: no {role} space (the actor must report it)"))
             })
             .and_then(|s| {
-                Space::try_from(s).map_err(|e| Status::invalid_argument(format!("join: {role} space: {e}")))
+                Space::try_from(s).map_err(|e| {
+                    untrusted::status(tonic::Code::InvalidArgument, format!("join: {role} space: {e}"))
+                })
             })?;
         if given != *expected {
-            return Err(Status::failed_precondition(format!(
-                "{role} space mismatch on {}: the actor's environment has {given}, this run's is {expected}",
-                want.id
-            )));
+            return Err(untrusted::status(
+                tonic::Code::FailedPrecondition,
+                format!(
+                    "{role} space mismatch on {}: the actor's environment has {given}, this run's is {expected}",
+                    want.id
+                ),
+            ));
         }
     }
     Ok(())
@@ -101,6 +113,8 @@ fn check_env(env: &EnvDescription, req: &pb::JoinRequest) -> Result<(), Status> 
 /// Answers a `Join`: a new actor id, and the run as `template` describes it.
 pub fn join(
     shared: &Shared,
+    sessions: &Sessions,
+    reject_log: &RejectLog,
     template: &JoinTemplate,
     run_id: &str,
     req: pb::JoinRequest,
@@ -108,7 +122,9 @@ pub fn join(
     check_protocol(req.protocol_version)?;
     if let Err(status) = check_env(&template.env, &req) {
         shared.server_counts().reject("join_env_mismatch");
-        tracing::warn!(build = %req.build, host = %req.hostname, "join refused: {}", status.message());
+        if let Some(suppressed) = reject_log.admit_now("join_env_mismatch") {
+            tracing::warn!(build = %quoted(&req.build), host = %quoted(&req.hostname), suppressed, "join refused: {}", status.message());
+        }
         return Err(status);
     }
     let actor_id = {
@@ -117,6 +133,7 @@ pub fn join(
         counts.next_actor_id += 1;
         id
     };
+    let session = sessions.issue(actor_id);
     let t = template;
     let epsilon = t.hints.ape_x.map_or(0.0, |a| a.epsilon_of(actor_id));
     let random_steps = {
@@ -129,7 +146,7 @@ pub fn join(
     } else {
         Vec::new()
     };
-    tracing::info!(actor_id, build = %req.build, host = %req.hostname, epsilon, random_steps, resumes = !resume_state.is_empty(), "actor joined");
+    tracing::info!(actor_id, build = %quoted(&req.build), host = %quoted(&req.hostname), epsilon, random_steps, resumes = !resume_state.is_empty(), "actor joined");
     Ok(pb::JoinResponse {
         protocol_version: PROTOCOL_VERSION,
         run_id: run_id.to_string(),
@@ -151,6 +168,7 @@ pub fn join(
         action_noise: pb::ActionNoise::from(t.hints.action_noise) as i32,
         rollouts_per_version: t.hints.rollouts_per_version,
         version_wait_ms: VERSION_WAIT_MS,
+        session,
     })
 }
 
@@ -198,18 +216,24 @@ mod tests {
         let shared = Shared::default();
         let t = template(ActorHints::default());
         let wrong_id = pb::JoinRequest { env_id: "Acrobot-v1".into(), ..request(PROTOCOL_VERSION) };
-        let e = join(&shared, &t, "run", wrong_id).unwrap_err();
+        let e = join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", wrong_id).unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("Acrobot-v1") && e.message().contains("CartPole-v1"), "{e}");
         let wrong_space = pb::JoinRequest {
             action_space: Some((&Space::Discrete { n: 3 }).into()),
             ..request(PROTOCOL_VERSION)
         };
-        let e = join(&shared, &t, "run", wrong_space).unwrap_err();
+        let e =
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", wrong_space).unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("Discrete(3)") && e.message().contains("Discrete(2)"), "{e}");
         let no_space = pb::JoinRequest { observation_space: None, ..request(PROTOCOL_VERSION) };
-        assert_eq!(join(&shared, &t, "run", no_space).unwrap_err().code(), tonic::Code::InvalidArgument);
+        assert_eq!(
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", no_space)
+                .unwrap_err()
+                .code(),
+            tonic::Code::InvalidArgument
+        );
         assert_eq!(shared.server_counts().next_actor_id, 0, "no id is spent on a refused actor");
         assert_eq!(shared.server_counts().rejected.get("join_env_mismatch"), Some(&3));
         let d = describe(&t, "run", &pb::DescribeRequest { protocol_version: PROTOCOL_VERSION }).unwrap();
@@ -221,8 +245,12 @@ mod tests {
     fn join_issues_consecutive_ids_and_own_seeds() {
         let shared = Shared::default();
         let t = template(ActorHints::default());
-        let a = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
-        let b = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        let a =
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", request(PROTOCOL_VERSION))
+                .unwrap();
+        let b =
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", request(PROTOCOL_VERSION))
+                .unwrap();
         assert_eq!((a.actor_id, b.actor_id), (0, 1));
         assert_ne!(a.seed, b.seed);
         assert_eq!(a.run_id, "run");
@@ -234,8 +262,15 @@ mod tests {
     #[test]
     fn join_refuses_another_protocol_version() {
         let shared = Shared::default();
-        let e = join(&shared, &template(ActorHints::default()), "run", request(PROTOCOL_VERSION + 1))
-            .unwrap_err();
+        let e = join(
+            &shared,
+            &Sessions::default(),
+            &RejectLog::default(),
+            &template(ActorHints::default()),
+            "run",
+            request(PROTOCOL_VERSION + 1),
+        )
+        .unwrap_err();
         assert_eq!(e.code(), tonic::Code::FailedPrecondition);
         assert!(e.message().contains("protocol version mismatch"), "{e}");
         assert_eq!(shared.server_counts().next_actor_id, 0, "no id is spent on a refused actor");
@@ -253,8 +288,12 @@ mod tests {
             ..ActorHints::default()
         };
         let t = template(hints);
-        let a = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
-        let b = join(&shared, &t, "run", request(PROTOCOL_VERSION)).unwrap();
+        let a =
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", request(PROTOCOL_VERSION))
+                .unwrap();
+        let b =
+            join(&shared, &Sessions::default(), &RejectLog::default(), &t, "run", request(PROTOCOL_VERSION))
+                .unwrap();
         assert_eq!(a.epsilon, 0.4);
         assert!((b.epsilon - 0.4f64.powf(8.0)).abs() < 1e-15);
         // 900 warm-up steps left over 2 actors × 4 envs: ⌈900 / 8⌉ vectorised steps each.

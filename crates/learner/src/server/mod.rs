@@ -1,8 +1,13 @@
 //! The learner's gRPC server: thin handlers ([`service`]) over the trainer's shared state, and
-//! the `Join` answer ([`join`]).
+//! the `Join` answer ([`join`]), rejection log lines rate-limited per reason ([`reject_log`]).
 
+pub mod connections;
+pub mod episodes;
+pub mod inflight;
 pub mod join;
+pub mod reject_log;
 pub mod service;
+pub mod sessions;
 
 pub use join::JoinTemplate;
-pub use service::LearnerService;
+pub use service::{LearnerService, StreamLimits};

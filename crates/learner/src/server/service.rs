@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::time::Duration;
 
 use herd_core::rollout::Rollout;
 use herd_wire::pb;
@@ -13,7 +14,11 @@ use tonic::{Request, Response, Status, Streaming};
 
 use herd_wire::RolloutShape;
 
+use super::connections::ConnectionStats;
+use super::inflight::InflightBudget;
 use super::join::{self, JoinTemplate};
+use super::reject_log::RejectLog;
+use super::sessions::{Sequence, Sessions};
 use crate::trainer::{Age, Shared};
 
 /// The service; cheap to clone.
@@ -29,6 +34,66 @@ pub struct LearnerService {
     pub template: Arc<JoinTemplate>,
     /// What a rollout of this run must look like.
     pub shape: Arc<RolloutShape>,
+    /// Rejection warnings, rate-limited per reason.
+    pub reject_log: Arc<RejectLog>,
+    /// The rollout streams' limits.
+    pub limits: Arc<StreamLimits>,
+    /// The sessions `Join` issued.
+    pub sessions: Arc<Sessions>,
+    /// The accept loop's counts (none when served from another listener, as in tests).
+    pub connections: Option<Arc<ConnectionStats>>,
+    /// The in-flight bytes budget (none without the layer).
+    pub inflight: Option<Arc<InflightBudget>>,
+}
+
+/// How many rollout streams may be open, and how long each may wait for its client.
+#[derive(Debug)]
+pub struct StreamLimits {
+    /// One permit per open rollout stream (`server.max_rollout_streams`).
+    pub streams: Arc<tokio::sync::Semaphore>,
+    /// The time a new stream has for its first rollout.
+    pub first_rollout: Duration,
+    /// The time an open stream has for each next rollout.
+    pub idle: Duration,
+}
+
+impl StreamLimits {
+    /// `max_streams` streams, each with these deadlines.
+    pub fn new(max_streams: usize, first_rollout: Duration, idle: Duration) -> Self {
+        Self { streams: Arc::new(tokio::sync::Semaphore::new(max_streams)), first_rollout, idle }
+    }
+}
+
+impl Default for StreamLimits {
+    /// The `[server]` defaults.
+    fn default() -> Self {
+        let d = crate::config::ServerConfig::default();
+        Self::new(
+            d.max_rollout_streams as usize,
+            Duration::from_secs_f64(d.first_rollout_timeout_seconds),
+            Duration::from_secs_f64(d.idle_stream_timeout_seconds),
+        )
+    }
+}
+
+/// How a failed inbound stream is counted and answered: a message that is not protobuf (or
+/// carries an invalid compression flag) is the client's error, `malformed` and
+/// INVALID_ARGUMENT; a message over `max_message_bytes` is `oversized` (OUT_OF_RANGE, as tonic
+/// says); anything else (a reset, an EOF inside a message) is a `stream_error`.
+fn classify_stream_error(status: Status) -> (&'static str, Status) {
+    let m = status.message();
+    match status.code() {
+        tonic::Code::OutOfRange => ("oversized", status),
+        tonic::Code::ResourceExhausted => ("inflight_budget", status),
+        tonic::Code::Internal
+            if m.starts_with("failed to decode Protobuf message")
+                || m.contains("invalid compression flag") =>
+        {
+            let message = format!("rollout rejected (malformed): {m}");
+            ("malformed", herd_wire::untrusted::status(tonic::Code::InvalidArgument, message))
+        }
+        _ => ("stream_error", status),
+    }
 }
 
 #[tonic::async_trait]
@@ -41,7 +106,15 @@ impl pb::learner_server::Learner for LearnerService {
     }
 
     async fn join(&self, request: Request<pb::JoinRequest>) -> Result<Response<pb::JoinResponse>, Status> {
-        join::join(&self.shared, &self.template, &self.shape.run_id, request.into_inner()).map(Response::new)
+        join::join(
+            &self.shared,
+            &self.sessions,
+            &self.reject_log,
+            &self.template,
+            &self.shape.run_id,
+            request.into_inner(),
+        )
+        .map(Response::new)
     }
 
     type StreamRolloutsStream = ReceiverStream<Result<pb::RolloutAck, Status>>;
@@ -50,15 +123,43 @@ impl pb::learner_server::Learner for LearnerService {
         &self,
         request: Request<Streaming<pb::Rollout>>,
     ) -> Result<Response<Self::StreamRolloutsStream>, Status> {
+        let Ok(permit) = self.limits.streams.clone().try_acquire_owned() else {
+            self.shared.server_counts().reject("stream_limit");
+            if let Some(suppressed) = self.reject_log.admit_now("stream_limit") {
+                tracing::warn!(suppressed, "rollout stream refused: server.max_rollout_streams are open");
+            }
+            return Err(Status::resource_exhausted(
+                "too many open rollout streams (server.max_rollout_streams); retry later",
+            ));
+        };
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(16);
         let svc = self.clone();
         tokio::spawn(async move {
+            let _permit = permit;
             svc.shared.connected.fetch_add(1, Ordering::AcqRel);
             // The actor of the stream (from its first rollout), for the departure's log line.
             let mut actor_of_stream: Option<u64> = None;
             loop {
-                let msg = match inbound.message().await {
+                // A client that opens a stream and sends nothing (or stops sending) does not
+                // keep it, or its place in `connected_actors`.
+                let (wait, reason) = match actor_of_stream {
+                    None => (svc.limits.first_rollout, "first_rollout_timeout"),
+                    Some(_) => (svc.limits.idle, "idle_timeout"),
+                };
+                let Ok(next) = tokio::time::timeout(wait, inbound.message()).await else {
+                    svc.shared.server_counts().reject(reason);
+                    if let Some(suppressed) = svc.reject_log.admit_now(reason) {
+                        tracing::warn!(actor = ?actor_of_stream, reason, suppressed, "rollout stream closed: no rollout for {wait:?}");
+                    }
+                    let status = Status::deadline_exceeded(format!(
+                        "no rollout within {wait:?} (server.{}_seconds); the stream is closed",
+                        if reason == "idle_timeout" { "idle_stream_timeout" } else { reason }
+                    ));
+                    let _ = tx.send(Err(status)).await;
+                    break;
+                };
+                let msg = match next {
                     Ok(Some(m)) => m,
                     Ok(None) => {
                         if let Some(actor) = actor_of_stream {
@@ -73,13 +174,11 @@ impl pb::learner_server::Learner for LearnerService {
                         break;
                     }
                     Err(status) => {
-                        let reason = if status.code() == tonic::Code::OutOfRange {
-                            "oversized"
-                        } else {
-                            "stream_error"
-                        };
+                        let (reason, status) = classify_stream_error(status);
                         svc.shared.server_counts().reject(reason);
-                        tracing::warn!(actor = ?actor_of_stream, %status, reason, "actor left: its rollout stream failed");
+                        if let Some(suppressed) = svc.reject_log.admit_now(reason) {
+                            tracing::warn!(actor = ?actor_of_stream, %status, reason, suppressed, "actor left: its rollout stream failed");
+                        }
                         let _ = tx.send(Err(status)).await;
                         break;
                     }
@@ -89,11 +188,55 @@ impl pb::learner_server::Learner for LearnerService {
                 let stopping = svc.shared.finished.load(Ordering::Acquire);
                 let (sequence, actor) = (msg.sequence, msg.actor_id);
                 actor_of_stream.get_or_insert(actor);
-                let rollout = match svc.shape.validate(msg) {
+                // Only an actor id `Join` issued, with its secret; each sequence number once.
+                match svc.sessions.check(actor, &msg.session, sequence) {
+                    Ok(Sequence::New { gap }) => {
+                        if gap > 0 {
+                            svc.shared.server_counts().sequence_gaps += gap;
+                        }
+                    }
+                    Ok(Sequence::Duplicate) => {
+                        svc.shared.server_counts().reject("duplicate");
+                        let dup = pb::RolloutAck {
+                            sequence,
+                            accepted: false,
+                            reason: "duplicate".into(),
+                            weights_version: version,
+                            run_finished: finished,
+                        };
+                        if tx.send(Ok(dup)).await.is_err() {
+                            break;
+                        }
+                        continue;
+                    }
+                    Err(rej) => {
+                        svc.shared.server_counts().reject(rej.reason);
+                        if let Some(suppressed) = svc.reject_log.admit_now(rej.reason) {
+                            tracing::warn!(actor, reason = rej.reason, suppressed, "{}", rej.message);
+                        }
+                        let _ = tx.send(Err(rej.status())).await;
+                        break;
+                    }
+                }
+                let rollout = match svc.shape.validate(msg).and_then(|mut r| {
+                    let unverified = svc.sessions.verify_episodes(&mut r)?;
+                    if unverified > 0 {
+                        svc.shared.server_counts().episodes_unverified += unverified;
+                    }
+                    Ok(r)
+                }) {
                     Ok(r) => r,
                     Err(rej) => {
                         svc.shared.server_counts().reject(rej.reason);
-                        tracing::warn!(actor, reason = rej.reason, "{}", rej.message);
+                        if let Some(suppressed) = svc.reject_log.admit_now(rej.reason) {
+                            tracing::warn!(
+                                actor,
+                                reason = rej.reason,
+                                suppressed,
+                                "{}",
+                                herd_wire::untrusted::capped(rej.message.clone())
+                            );
+                        }
                         let _ = tx.send(Err(rej.status())).await;
                         break;
                     }
@@ -113,6 +256,15 @@ impl pb::learner_server::Learner for LearnerService {
                             "rollout policy_version {} is newer than the learner's {newest}",
                             rollout.policy_version
                         ));
+                        if let Some(suppressed) = svc.reject_log.admit_now("future_version") {
+                            tracing::warn!(
+                                actor,
+                                reason = "future_version",
+                                suppressed,
+                                "{}",
+                                status.message()
+                            );
+                        }
                         let _ = tx.send(Err(status)).await;
                         break;
                     }
@@ -156,10 +308,14 @@ impl pb::learner_server::Learner for LearnerService {
     ) -> Result<Response<Self::WatchWeightsStream>, Status> {
         let req = request.into_inner();
         if req.run_id != self.shape.run_id {
-            return Err(Status::failed_precondition(format!(
-                "run id {:?} is not this run's ({:?}); join again",
-                req.run_id, self.shape.run_id
-            )));
+            return Err(herd_wire::untrusted::status(
+                tonic::Code::FailedPrecondition,
+                format!(
+                    "run id {} is not this run's ({:?}); join again",
+                    herd_wire::untrusted::quoted(&req.run_id),
+                    self.shape.run_id
+                ),
+            ));
         }
         let mut rx = self.weights.clone();
         let (tx, out) = mpsc::channel(1);
@@ -186,7 +342,17 @@ impl pb::learner_server::Learner for LearnerService {
         &self,
         _request: Request<pb::StatusRequest>,
     ) -> Result<Response<pb::StatusResponse>, Status> {
-        Ok(Response::new(status_response(&self.shared)))
+        let mut status = status_response(&self.shared);
+        // Rollouts waiting now, read from the queue itself (the trainer's figure is as of its
+        // last training step, and misses the rollouts it dropped since).
+        status.queue_depth = (self.queue.max_capacity() - self.queue.capacity()) as u32;
+        if let Some(c) = &self.connections {
+            status.open_connections = c.open() as u32;
+            status.connections_refused = c.refused.load(Ordering::Acquire);
+            status.handshake_timeouts = c.handshake_timeouts.load(Ordering::Acquire);
+        }
+        status.inflight_bytes = self.inflight.as_ref().map_or(0, |b| b.used());
+        Ok(Response::new(status))
     }
 }
 
@@ -195,6 +361,11 @@ pub fn status_response(shared: &Shared) -> pb::StatusResponse {
     let wall = shared.wall_seconds();
     let st = shared.snapshot();
     let live = shared.live().clone();
+    // Copied out: a guard held in the literal below would deadlock a second lock.
+    let (unauthenticated_calls, sequence_gaps, episodes_unverified) = {
+        let c = shared.server_counts();
+        (c.unauthenticated_calls, c.sequence_gaps, c.episodes_unverified)
+    };
     pb::StatusResponse {
         run_id: st.run_id.clone(),
         env_id: shared.env_id.clone(),
@@ -217,5 +388,13 @@ pub fn status_response(shared: &Shared) -> pb::StatusResponse {
         eval_mean_return: st.eval.last_mean_return.unwrap_or(f64::NAN),
         eval_env_steps: st.eval.last_env_steps.unwrap_or(0),
         best_eval_return: st.eval.best_mean_return.unwrap_or(f64::NAN),
+        unauthenticated_calls,
+        sequence_gaps,
+        episodes_unverified,
+        // The accept loop's figures: the service fills them in (`LearnerService::status`).
+        open_connections: 0,
+        connections_refused: 0,
+        handshake_timeouts: 0,
+        inflight_bytes: 0,
     }
 }

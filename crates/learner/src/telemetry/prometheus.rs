@@ -61,9 +61,22 @@ pub const ROLLOUTS_REJECTED: Series = series(
     "Rollouts rejected at the boundary or dropped by the trainer, and updates skipped for non-finite gradients, by reason, over the whole run.",
 );
 
+/// Calls refused for a missing or wrong bearer token.
+pub const UNAUTHENTICATED_CALLS: Series = series(
+    "herd_unauthenticated_calls_total",
+    "Calls of any RPC refused for a missing or wrong bearer token, since this learner process started.",
+);
+
 /// Every counter.
-pub const COUNTERS: [Series; 6] =
-    [ENV_STEPS, UPDATES, EPISODES, ROLLOUTS_ACCEPTED, ROLLOUTS_TRAINED, ROLLOUTS_REJECTED];
+pub const COUNTERS: [Series; 7] = [
+    ENV_STEPS,
+    UPDATES,
+    EPISODES,
+    ROLLOUTS_ACCEPTED,
+    ROLLOUTS_TRAINED,
+    ROLLOUTS_REJECTED,
+    UNAUTHENTICATED_CALLS,
+];
 
 // Gauges, set once per reporting window (about a second).
 

@@ -398,7 +398,7 @@ mod tests {
             rollouts_accepted: 3,
             ..Default::default()
         };
-        resumed.reject("unauthenticated");
+        resumed.reject("malformed");
         let shared = Arc::new(Shared::new(
             &cfg.env_id,
             cfg.algo.name(),
@@ -449,7 +449,7 @@ mod tests {
             "herd_updates_total 53",
             "herd_rollouts_accepted_total 3",
             "herd_rollouts_trained_total 3",
-            "herd_rollouts_rejected_total{reason=\"unauthenticated\"} 1",
+            "herd_rollouts_rejected_total{reason=\"malformed\"} 1",
             "herd_connected_actors 0",
             "herd_charts_queue_depth 0",
         ] {

@@ -138,5 +138,7 @@ pub(crate) fn report(
     for (reason, n) in rejected {
         metrics::counter!(prom::ROLLOUTS_REJECTED.name, "reason" => reason).absolute(n);
     }
+    let unauthenticated = shared.server_counts().unauthenticated_calls;
+    metrics::counter!(prom::UNAUTHENTICATED_CALLS.name).absolute(unauthenticated);
     tracing::info!(env_steps, updates, sps = sps as u64, mean_return = mean_ret, "progress");
 }

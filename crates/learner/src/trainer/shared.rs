@@ -4,7 +4,7 @@
 //! Each counter has one writer. The trainer owns the run's training counters ([`RunState`]:
 //! steps, updates, episodes, the weights version, and what it drops when a rollout's turn
 //! comes); the server owns what happens at the boundary ([`ServerCounts`]: actor ids issued,
-//! rollouts accepted into the queue, rejections and unauthenticated calls). Readers (`Status`,
+//! rollouts accepted into the queue, rejections, and unauthenticated calls apart). Readers (`Status`,
 //! the reports, checkpoints) see the two merged by [`Shared::snapshot`].
 
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -22,8 +22,17 @@ pub struct ServerCounts {
     pub next_actor_id: u64,
     /// Rollouts accepted into the training queue.
     pub rollouts_accepted: u64,
-    /// Rollouts refused or dropped at the boundary, and calls refused, by reason.
+    /// Rollouts refused or dropped at the boundary, and joins refused, by reason.
     pub rejected: BTreeMap<String, u64>,
+    /// Calls of any RPC refused for a missing or wrong bearer token (counted apart from the
+    /// rollouts: anyone can make these, so they must not move the rollout figures). Live only,
+    /// not checkpointed.
+    pub unauthenticated_calls: u64,
+    /// Sequence numbers skipped within actors' sessions. Live only.
+    pub sequence_gaps: u64,
+    /// Episodes that began before their actor's session, so that the learner could not check
+    /// them and did not count them. Live only.
+    pub episodes_unverified: u64,
 }
 
 impl ServerCounts {
@@ -79,6 +88,7 @@ impl Shared {
             next_actor_id: state.next_actor_id,
             rollouts_accepted: state.rollouts_accepted,
             rejected: std::mem::take(&mut state.rejected),
+            ..ServerCounts::default()
         };
         Self {
             weights_version: AtomicU64::new(state.weights_version),

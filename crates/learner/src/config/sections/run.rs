@@ -273,6 +273,30 @@ pub struct ServerConfig {
     /// calls are still taken, before the server stops (so probes and load balancers see the
     /// learner leave); in [0, 60].
     pub shutdown_grace_seconds: f64,
+    /// A new connection that has not sent its first 24 bytes (the HTTP/2 preface, or a TLS
+    /// ClientHello) within this many seconds is closed; the TLS handshake has the same limit.
+    pub handshake_timeout_seconds: f64,
+    /// Open connections at most; one over it is closed at once (counted, never queued). Each
+    /// connection can buffer up to 1 MiB (its HTTP/2 window) beyond `max_inflight_bytes`.
+    pub max_connections: u32,
+    /// Concurrent HTTP/2 streams per connection (an actor uses three: rollouts, weights,
+    /// status).
+    pub max_streams_per_connection: u32,
+    /// Open rollout streams at most, over all connections (a few per expected actor); one more
+    /// is refused with RESOURCE_EXHAUSTED.
+    pub max_rollout_streams: u32,
+    /// A rollout stream that sends no rollout within this many seconds of opening is closed
+    /// with DEADLINE_EXCEEDED.
+    pub first_rollout_timeout_seconds: f64,
+    /// A rollout stream that sends no rollout for this many seconds is closed with
+    /// DEADLINE_EXCEEDED (an actor reconnects).
+    pub idle_stream_timeout_seconds: f64,
+    /// Bytes of messages still arriving, over all streams; a stream whose next bytes would
+    /// overrun it fails with RESOURCE_EXHAUSTED. With `max_connections`, the queue and
+    /// `max_message_bytes` it bounds the learner's memory for incoming data: at most
+    /// `max_inflight_bytes + (learner.queue_capacity + 1) × max_message_bytes +
+    /// max_connections × 1 MiB`. At least `max_message_bytes`.
+    pub max_inflight_bytes: u64,
 }
 
 impl Default for ServerConfig {
@@ -286,6 +310,13 @@ impl Default for ServerConfig {
             tls_key: None,
             metrics_listen: None,
             shutdown_grace_seconds: 0.5,
+            handshake_timeout_seconds: 10.0,
+            max_connections: 256,
+            max_streams_per_connection: 16,
+            max_rollout_streams: 128,
+            first_rollout_timeout_seconds: 60.0,
+            idle_stream_timeout_seconds: 120.0,
+            max_inflight_bytes: 256 << 20,
         }
     }
 }
@@ -302,6 +333,18 @@ impl ServerConfig {
         );
         c.positive("keepalive_interval_seconds", self.keepalive_interval_seconds);
         c.positive("keepalive_timeout_seconds", self.keepalive_timeout_seconds);
+        c.positive_finite("handshake_timeout_seconds", self.handshake_timeout_seconds);
+        c.range("max_connections", self.max_connections, 1..=1_000_000);
+        c.range("max_streams_per_connection", self.max_streams_per_connection, 3..=10_000);
+        c.range("max_rollout_streams", self.max_rollout_streams, 1..=1_000_000);
+        c.positive_finite("first_rollout_timeout_seconds", self.first_rollout_timeout_seconds);
+        c.positive_finite("idle_stream_timeout_seconds", self.idle_stream_timeout_seconds);
+        c.require(
+            self.max_inflight_bytes >= self.max_message_bytes,
+            "max_inflight_bytes",
+            self.max_inflight_bytes,
+            "at least max_message_bytes",
+        );
         c.require(
             (0.0..=60.0).contains(&self.shutdown_grace_seconds),
             "shutdown_grace_seconds",

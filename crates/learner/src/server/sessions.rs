@@ -1,0 +1,187 @@
+//! Actor sessions: the identity `Join` issues and every rollout must prove. `Join` hands out
+//! an actor id and a random 128-bit session secret; a rollout whose actor id has no session,
+//! or whose secret is not that session's, is refused with FAILED_PRECONDITION (the actor joins
+//! again). Within a session, sequence numbers must increase: a rollout with a sequence number
+//! already seen is a duplicate (a replay), acknowledged `accepted = false, reason =
+//! "duplicate"` and never trained on; a jump forward is counted as a gap.
+//!
+//! Each session also keeps the episodes in progress of its environments, so that the episode
+//! figures come from the rewards the learner received, not from what the actor claims
+//! ([`super::episodes`]).
+//!
+//! Memory stays bounded: at most [`MAX_SESSIONS`] sessions are kept, and a `Join` beyond that
+//! evicts the session that has been quiet longest (its actor, if it is still alive, is refused
+//! and joins again).
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use tonic::Code;
+
+use herd_core::rollout::Rollout;
+use herd_wire::Rejection;
+
+use super::episodes::EpisodeLedger;
+
+/// Sessions kept at most.
+pub const MAX_SESSIONS: usize = 4096;
+
+/// What the sequence number of an authenticated rollout says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sequence {
+    /// The next one, or a jump forward over `gap` numbers never received.
+    New {
+        /// Sequence numbers skipped.
+        gap: u64,
+    },
+    /// Seen before in this session: a replay.
+    Duplicate,
+}
+
+#[derive(Debug)]
+struct Session {
+    secret: String,
+    /// The episodes in progress (none before the first rollout, and after a gap).
+    ledger: Option<EpisodeLedger>,
+    /// The sequence number expected next (none before the first rollout: a deterministic
+    /// actor resumes from its snapshot's).
+    next: Option<u64>,
+    last_seen: Instant,
+}
+
+/// The live sessions.
+#[derive(Debug, Default)]
+pub struct Sessions {
+    inner: Mutex<HashMap<u64, Session>>,
+}
+
+impl Sessions {
+    /// A new session for `actor_id`; its secret.
+    pub fn issue(&self, actor_id: u64) -> String {
+        let secret = format!("{:032x}", rand::random::<u128>());
+        let mut map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        if map.len() >= MAX_SESSIONS
+            && let Some(oldest) = map.iter().min_by_key(|(_, s)| s.last_seen).map(|(id, _)| *id)
+        {
+            map.remove(&oldest);
+        }
+        map.insert(
+            actor_id,
+            Session { secret: secret.clone(), ledger: None, next: None, last_seen: Instant::now() },
+        );
+        secret
+    }
+
+    /// Checks that `secret` is `actor_id`'s session, and what `sequence` is in it.
+    pub fn check(&self, actor_id: u64, secret: &str, sequence: u64) -> Result<Sequence, Rejection> {
+        let mut map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(s) = map.get_mut(&actor_id) else {
+            return Err(Rejection {
+                code: Code::FailedPrecondition,
+                reason: "unknown_session",
+                message: format!("actor id {actor_id} has no session with this learner; join again"),
+            });
+        };
+        if !herd_wire::auth::constant_time_eq(s.secret.as_bytes(), secret.as_bytes()) {
+            return Err(Rejection {
+                code: Code::FailedPrecondition,
+                reason: "wrong_session",
+                message: format!("the session secret is not actor {actor_id}'s; join again"),
+            });
+        }
+        s.last_seen = Instant::now();
+        Ok(match s.next {
+            Some(next) if sequence < next => Sequence::Duplicate,
+            next => {
+                s.next = Some(sequence + 1);
+                let gap = next.map_or(0, |n| sequence - n);
+                if gap > 0 {
+                    // Steps never received: the episodes in progress cannot be checked.
+                    s.ledger = None;
+                }
+                Sequence::New { gap }
+            }
+        })
+    }
+
+    /// Replaces the rollout's claimed episodes by those its rewards and flags prove (see
+    /// [`super::episodes`]); the number that began before the session, or the refusal of a
+    /// forgery.
+    pub fn verify_episodes(&self, rollout: &mut Rollout) -> Result<u64, Rejection> {
+        let mut map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(s) = map.get_mut(&rollout.actor_id) else {
+            return Err(Rejection {
+                code: Code::FailedPrecondition,
+                reason: "unknown_session",
+                message: format!(
+                    "actor id {} has no session with this learner; join again",
+                    rollout.actor_id
+                ),
+            });
+        };
+        let ledger = s.ledger.get_or_insert_with(|| EpisodeLedger::new(rollout.b));
+        let v = ledger
+            .verify(rollout.b, &rollout.rewards, &rollout.terminated, &rollout.truncated, &rollout.episodes)
+            .map_err(|message| Rejection {
+                code: Code::InvalidArgument,
+                reason: "forged_episodes",
+                message,
+            })?;
+        rollout.episodes = v.counted;
+        Ok(v.unverified)
+    }
+
+    /// Sessions kept now.
+    pub fn len(&self) -> usize {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
+    /// Whether none is kept.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_issued_secret_passes_and_replays_are_duplicates() {
+        let s = Sessions::default();
+        let a = s.issue(0);
+        let b = s.issue(1);
+        assert_ne!(a, b);
+        assert_eq!(a.len(), 32);
+        assert_eq!(s.check(7, &a, 0).unwrap_err().reason, "unknown_session");
+        assert_eq!(s.check(0, &b, 0).unwrap_err().reason, "wrong_session");
+        assert_eq!(s.check(0, "", 0).unwrap_err().code, Code::FailedPrecondition);
+        // The first rollout sets the base (a resumed deterministic actor starts where it was).
+        assert_eq!(s.check(0, &a, 5), Ok(Sequence::New { gap: 0 }));
+        assert_eq!(s.check(0, &a, 6), Ok(Sequence::New { gap: 0 }));
+        assert_eq!(s.check(0, &a, 6), Ok(Sequence::Duplicate));
+        assert_eq!(s.check(0, &a, 2), Ok(Sequence::Duplicate));
+        assert_eq!(s.check(0, &a, 10), Ok(Sequence::New { gap: 3 }));
+        assert_eq!(s.check(0, &a, 11), Ok(Sequence::New { gap: 0 }));
+    }
+
+    #[test]
+    fn sessions_are_bounded_and_a_quiet_one_goes() {
+        let s = Sessions::default();
+        let first = s.issue(0);
+        for id in 1..MAX_SESSIONS as u64 {
+            s.issue(id);
+        }
+        // Actor 0 is active: actor 1 is now the quietest.
+        s.check(0, &first, 0).unwrap();
+        s.issue(MAX_SESSIONS as u64);
+        assert_eq!(s.len(), MAX_SESSIONS);
+        assert!(s.check(0, &first, 1).is_ok(), "the active session stays");
+        let gone = (1..MAX_SESSIONS as u64)
+            .filter(|&id| s.check(id, "x", 0).unwrap_err().reason == "unknown_session")
+            .count();
+        assert_eq!(gone, 1, "one quiet session made room");
+    }
+}
