@@ -371,6 +371,16 @@ async fn partial_messages(
     out
 }
 
+/// A learner without a token, with `server` (TOML lines) added to its `[server]` table; its
+/// process, URL, pid and `host:port`.
+fn hostile_learner(dir: &std::path::Path, server: &str) -> (Proc, String, u32, String) {
+    let cfg = config(dir, &format!("total_env_steps = 1000000000\n[server]\n{server}"));
+    let (learner, url) = start_learner(&cfg, &dir.join("run"), "127.0.0.1:0", &[], &[]);
+    let pid = learner.0.id();
+    let addr = url.strip_prefix("http://").unwrap().to_string();
+    (learner, url, pid, addr)
+}
+
 /// Without a token: sockets that never send a byte, more connections than allowed, streams
 /// that never send a rollout, and incomplete messages on many streams. Each is bounded by a
 /// `[server]` limit, counted, measured (open descriptors, RSS) before, during and after, and a
@@ -378,16 +388,11 @@ async fn partial_messages(
 #[test]
 fn hostile_connections_and_streams_are_bounded() {
     let dir = temp_dir("hostile");
-    let cfg = config(
+    let (_learner, url, pid, addr) = hostile_learner(
         &dir,
-        "total_env_steps = 100000000\n[server]\nhandshake_timeout_seconds = 1.0\nmax_connections = 24\n\
-         max_rollout_streams = 20\nfirst_rollout_timeout_seconds = 2.0\nidle_stream_timeout_seconds = 3.0\n\
-         max_inflight_bytes = 16777216\n",
+        "handshake_timeout_seconds = 1.0\nmax_connections = 24\nmax_rollout_streams = 20\n\
+         first_rollout_timeout_seconds = 2.0\nidle_stream_timeout_seconds = 3.0\nmax_inflight_bytes = 16777216\n",
     );
-    let run = dir.join("run");
-    let (learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
-    let pid = learner.0.id();
-    let addr = url.strip_prefix("http://").unwrap().to_string();
     let rt = rt();
     let mut c = client_with(&rt, &url, None);
     let status =
@@ -558,5 +563,285 @@ fn out_of_descriptors_the_accept_loop_backs_off() {
     std::thread::sleep(Duration::from_millis(2500));
     let mut fresh = client_with(&rt, &url, None);
     rt.block_on(fresh.status(pb::StatusRequest {})).expect("a new client gets in");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A small deterministic generator for synthetic rollouts (xorshift64*).
+struct Fuzz(u64);
+
+impl Fuzz {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    /// Uniform in [lo, hi).
+    fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * ((self.next() >> 40) as f32 / (1u64 << 24) as f32)
+    }
+}
+
+/// Synthetic rollouts a client that never stepped an environment could send and have
+/// accepted: observations within the space's bounds (the unbounded velocities within ±`vel`),
+/// random actions, behaviour log-probabilities in [`logp.0`, `logp.1`), rewards in ±`rew`,
+/// episode ends with probability `p_end` and claims that add up.
+struct Synthetic {
+    fuzz: Fuzz,
+    vel: f32,
+    logp: (f32, f32),
+    rew: f32,
+    p_end: f32,
+    /// Every action 0 (a fuzzer's default value) instead of random ones.
+    one_action: bool,
+    /// Episode ends are time-limit truncations.
+    truncate: bool,
+    ret: Vec<f64>,
+    len: Vec<u32>,
+}
+
+impl Synthetic {
+    fn rollout(
+        &mut self,
+        actor_id: u64,
+        session: &str,
+        run_id: &str,
+        sequence: u64,
+        version: u64,
+    ) -> pb::Rollout {
+        let (t, b, o) = (32usize, 16usize, 4usize);
+        let f = &mut self.fuzz;
+        let mut obs = Vec::with_capacity((t + 1) * b * o);
+        for _ in 0..(t + 1) * b {
+            obs.extend([
+                f.uniform(-4.8, 4.8),
+                f.uniform(-self.vel, self.vel),
+                f.uniform(-0.418, 0.418),
+                f.uniform(-self.vel, self.vel),
+            ]);
+        }
+        let actions: Vec<i64> =
+            (0..t * b).map(|_| if self.one_action { 0 } else { (f.next() & 1) as i64 }).collect();
+        let logp: Vec<f32> = (0..t * b).map(|_| f.uniform(self.logp.0, self.logp.1)).collect();
+        let logits: Vec<f32> = (0..t * b * 2).map(|_| f.uniform(-3.0, 3.0)).collect();
+        let rewards: Vec<f32> = (0..t * b).map(|_| f.uniform(-self.rew, self.rew)).collect();
+        let ends: Vec<bool> = (0..t * b).map(|_| f.uniform(0.0, 1.0) < self.p_end).collect();
+        // Time-limit truncations (with final observations) instead of terminations.
+        let (terminated, truncated) = if self.truncate {
+            (vec![false; t * b], ends.clone())
+        } else {
+            (ends.clone(), vec![false; t * b])
+        };
+        let mut final_obs = Vec::new();
+        for _ in truncated.iter().filter(|&&x| x) {
+            final_obs.extend([
+                f.uniform(-4.8, 4.8),
+                f.uniform(-self.vel, self.vel),
+                f.uniform(-0.418, 0.418),
+                f.uniform(-self.vel, self.vel),
+            ]);
+        }
+        let mut episodes = Vec::new();
+        for k in 0..t * b {
+            let i = k % b;
+            self.ret[i] += rewards[k] as f64;
+            self.len[i] += 1;
+            if ends[k] {
+                episodes.push(pb::Episode { episode_return: self.ret[i], length: self.len[i] });
+                self.ret[i] = 0.0;
+                self.len[i] = 0;
+            }
+        }
+        let r = Rollout {
+            actor_id,
+            sequence,
+            policy_version: version,
+            t,
+            b,
+            obs,
+            actions: RolloutActions::Discrete(actions),
+            behaviour_log_probs: logp,
+            behaviour_logits: logits,
+            rewards,
+            terminated,
+            truncated,
+            truncated_final_obs: final_obs,
+            episodes: vec![],
+            actor_state: vec![],
+        };
+        pb::Rollout { session: session.into(), episodes, ..to_wire(&r, run_id, o) }
+    }
+}
+
+/// Finding 7 of the hostile-client audit (a real actor that never recovered after a fuzzing
+/// phase): 2 500 synthetic rollouts that the learner accepts, in five kinds — moderate;
+/// velocities of ±1e30; behaviour log-probabilities of ±1e30; rewards of ±1e30 with every
+/// action 0; time-limit truncations with extreme final observations — and then a real actor,
+/// which must still solve CartPole (mean of 20 episodes ≥ 475) within 60 s.
+#[test]
+fn after_synthetic_rollouts_a_real_actor_still_solves() {
+    let dir = temp_dir("poison");
+    let cfg = config(&dir, "total_env_steps = 1000000000\n");
+    let run = dir.join("run");
+    let (_learner, url) = start_learner(&cfg, &run, "127.0.0.1:0", &[], &[]);
+    let rt = rt();
+    let mut c = client_with(&rt, &url, None);
+    let info = herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap();
+    let join =
+        rt.block_on(c.join(pb::JoinRequest::new("fuzz".into(), "f".into(), &info))).unwrap().into_inner();
+    let kinds = [
+        (10.0, (-5.0, 0.0), 1.0, 0.05, false, false),
+        (1e30, (-5.0, 0.0), 1.0, 0.05, false, false),
+        (10.0, (-1e30, 1e30), 1.0, 0.05, false, false),
+        (10.0, (-0.7, -0.69), 1e30, 0.05, true, false),
+        (1e30, (-5.0, 0.0), 1e30, 0.3, false, true),
+    ];
+    let mut accepted = 0;
+    let mut seq = 0;
+    // One generator: its episode bookkeeping carries across the kinds, as the learner's does.
+    let mut syn = Synthetic {
+        fuzz: Fuzz(0x9E37_79B9_7F4A_7C15),
+        vel: 0.0,
+        logp: (0.0, 0.0),
+        rew: 0.0,
+        p_end: 0.0,
+        one_action: false,
+        truncate: false,
+        ret: vec![0.0; 16],
+        len: vec![0; 16],
+    };
+    for &(vel, logp, rew, p_end, one_action, truncate) in &kinds {
+        (syn.vel, syn.logp, syn.rew, syn.p_end, syn.one_action, syn.truncate) =
+            (vel, logp, rew, p_end, one_action, truncate);
+        for _ in 0..500 {
+            let version = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().policy_version;
+            let r = syn.rollout(join.actor_id, &join.session, &join.run_id, seq, version);
+            seq += 1;
+            accepted += send(&rt, &mut c, r).unwrap().accepted as u32;
+        }
+    }
+    assert!(accepted >= 2400, "the synthetic rollouts were accepted: {accepted} of 2500");
+    let _actor = start_actor(&url, &[]);
+    wait_for(
+        Duration::from_secs(60),
+        "the real actor to solve CartPole after the synthetic rollouts",
+        || rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().mean_return_last20 >= 475.0,
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A bounded soak: for 60 s two real actors train while hostile clients, without a token,
+/// open silent sockets, open rollout streams they never use, send incomplete 4 MiB messages,
+/// malformed rollouts, rollouts of sessions they do not have, forged episodes and replays.
+/// Training progresses in every 10 s window, and the learner's RSS and descriptors stay flat.
+#[test]
+fn sixty_seconds_of_hostile_clients_while_actors_train() {
+    let dir = temp_dir("soak");
+    let (_learner, url, pid, addr) = hostile_learner(
+        &dir,
+        "handshake_timeout_seconds = 1.0\nmax_connections = 64\nmax_rollout_streams = 24\n\
+         first_rollout_timeout_seconds = 2.0\nidle_stream_timeout_seconds = 3.0\nmax_inflight_bytes = 33554432\n",
+    );
+    let rt = rt();
+    let mut c = client_with(&rt, &url, None);
+    let _a = start_actor(&url, &[]);
+    let _b = start_actor(&url, &[]);
+    let status =
+        |c: &mut herd_wire::Client| rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner();
+    wait_for(Duration::from_secs(60), "training to start", || status(&mut c).env_steps > 20_000);
+    let info = herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap();
+    let join =
+        rt.block_on(c.join(pb::JoinRequest::new("fuzz".into(), "f".into(), &info))).unwrap().into_inner();
+    let mut syn = Synthetic {
+        fuzz: Fuzz(7),
+        vel: 3.0,
+        logp: (-2.0, 0.0),
+        rew: 1.0,
+        p_end: 0.0,
+        one_action: false,
+        truncate: false,
+        ret: vec![0.0; 16],
+        len: vec![0; 16],
+    };
+    let mut seq = 0u64;
+    let start = std::time::Instant::now();
+    let (mut samples, mut steps) = (Vec::new(), Vec::new());
+    let mut held_streams = std::collections::VecDeque::new();
+    let mut silent = std::collections::VecDeque::new();
+    let mut second = 0u64;
+    while start.elapsed() < Duration::from_secs(60) {
+        second += 1;
+        // Sockets that say nothing, held for about 2.5 s (the handshake deadline closes them).
+        silent
+            .push_back((0..20).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect::<Vec<_>>());
+        if silent.len() > 4 {
+            silent.pop_front();
+        }
+        // Rollout streams opened and never used, on a connection of their own, held for about
+        // 2.5 s (the first-rollout deadline closes them).
+        let mut hc = client_with(&rt, &url, None);
+        let mut streams = Vec::new();
+        for _ in 0..5 {
+            if let Ok(s) = rt.block_on(hc.stream_rollouts(tokio_stream::pending::<pb::Rollout>())) {
+                streams.push(s.into_inner());
+            }
+        }
+        held_streams.push_back((hc, streams));
+        if held_streams.len() > 4 {
+            held_streams.pop_front();
+        }
+        // Incomplete 4 MiB messages (the in-flight budget and the deadlines bound them).
+        let partial = rt.block_on(async {
+            let p = partial_messages(&addr, 3, (8 << 20) - 1, 4 << 20).await;
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            p
+        });
+        drop(partial);
+        // Malformed, sessionless, forged and replayed rollouts.
+        let version = status(&mut c).policy_version;
+        let mut nan = syn.rollout(join.actor_id, &join.session, &join.run_id, seq, version);
+        seq += 1;
+        nan.rewards.as_mut().unwrap().data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        let _ = send(&rt, &mut c, nan);
+        let _ = send(&rt, &mut c, syn.rollout(join.actor_id, "", &join.run_id, seq, version));
+        let forged = pb::Rollout {
+            episodes: vec![pb::Episode { episode_return: 1e308, length: 10 }; 20],
+            ..syn.rollout(join.actor_id, &join.session, &join.run_id, seq + 1, version)
+        };
+        seq += 2;
+        let _ = send(&rt, &mut c, forged);
+        let once = syn.rollout(join.actor_id, &join.session, &join.run_id, seq, version);
+        seq += 1;
+        let _ = send(&rt, &mut c, once.clone());
+        let _ = send(&rt, &mut c, once);
+        if second % 5 == 0 {
+            samples.push((start.elapsed().as_secs_f64(), rss_kb(pid), open_fds(pid)));
+            steps.push(status(&mut c).env_steps);
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    drop((silent, held_streams));
+    let s = status(&mut c);
+    eprintln!(
+        "soak: (seconds, RSS kB, descriptors) {samples:?}; env steps {steps:?}; rejected {:?}",
+        s.rejected
+    );
+    // Training progressed in every 10 s window.
+    for w in steps.windows(3) {
+        assert!(w[2] > w[0] + 10_000, "no training progress in a 10 s window: {steps:?}");
+    }
+    // RSS and descriptors flat: the second half never exceeds the first half's peak by more
+    // than 32 MiB (allocator noise), descriptors stay under the connection cap.
+    let half = samples.len() / 2;
+    let first_peak = samples[..half].iter().map(|s| s.1).max().unwrap();
+    let second_peak = samples[half..].iter().map(|s| s.1).max().unwrap();
+    assert!(second_peak <= first_peak + 32 * 1024, "RSS grew: {samples:?}");
+    assert!(samples.iter().all(|s| s.2 <= 64 + 32), "descriptors: {samples:?}");
+    assert!(s.mean_return_last20 < 1e6, "the forged episodes moved the figures: {}", s.mean_return_last20);
+    let count = |reason: &str| s.rejected.iter().find(|r| r.reason == reason).map_or(0, |r| r.count);
+    for reason in ["non_finite", "wrong_session", "forged_episodes", "duplicate", "first_rollout_timeout"] {
+        assert!(count(reason) >= 20, "{reason}: {:?}", s.rejected);
+    }
+    assert!(s.handshake_timeouts >= 100, "{s:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -65,9 +65,14 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     let mut state = RunState::default();
     let mut actor_state = Vec::new();
     if opts.resume {
-        match checkpoint::list(&run_dir)?.last() {
-            Some(dir) => {
-                let c = checkpoint::read(dir)?;
+        match checkpoint::newest_intact(&run_dir)? {
+            Some((dir, c, skipped)) => {
+                for (bad, e) in &skipped {
+                    tracing::warn!(checkpoint = %bad.display(), "--resume: checkpoint skipped, it is not intact: {e}");
+                }
+                if !skipped.is_empty() {
+                    tracing::warn!(checkpoint = %dir.display(), skipped = skipped.len(), "--resume: resuming from the newest intact checkpoint");
+                }
                 algo.load(&c.files, &dir.display().to_string())?;
                 state = c.state;
                 actor_state = c.actor_state;

@@ -391,6 +391,7 @@ pub fn status_response(shared: &Shared) -> pb::StatusResponse {
         unauthenticated_calls,
         sequence_gaps,
         episodes_unverified,
+        checkpoint_failures: live.checkpoint_failures,
         // The accept loop's figures: the service fills them in (`LearnerService::status`).
         open_connections: 0,
         connections_refused: 0,

@@ -6,7 +6,14 @@
 //!
 //! Each checkpoint is a directory `checkpoints/ckpt-<updates>` written as a whole into a
 //! temporary directory (every file fsynced), then renamed into place and the parent fsynced:
-//! a crash leaves either a complete checkpoint or none. The newest `keep` are kept.
+//! a crash leaves either a complete checkpoint or none. The newest `keep` are kept. A write
+//! that fails (a full disk) removes its temporary directory and leaves the older checkpoints
+//! as they were.
+//!
+//! `manifest.json` lists every other file with its length and CRC-32C, and [`read`] checks
+//! them: a checkpoint truncated or damaged after it was written is refused with the file and
+//! what is wrong, and `--resume` falls back to the newest one that is intact
+//! ([`newest_intact`]). Checkpoints of herd versions before the manifest load unchecked.
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +29,15 @@ const STATE: &str = "state.json";
 const CONFIG: &str = "config.toml";
 /// The actor's state after the last rollout trained on (deterministic mode).
 const ACTOR_STATE: &str = "actor_state.json";
+/// Every other file's length and CRC-32C.
+const MANIFEST: &str = "manifest.json";
+
+/// One file's entry in the manifest.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Entry {
+    bytes: u64,
+    crc32c: u32,
+}
 
 /// What a checkpoint holds.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,22 +73,12 @@ pub fn write(
         std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
     }
     std::fs::create_dir(&tmp).map_err(io_err(&tmp))?;
-    for (name, bytes) in files {
-        if name.contains('/') || [STATE, CONFIG, ACTOR_STATE].contains(&name.as_str()) {
-            return Err(LearnerError::Checkpoint {
-                path: tmp.display().to_string(),
-                detail: format!("invalid file name {name:?}"),
-            });
-        }
-        write_atomic(&tmp.join(name), bytes)?;
+    let written = write_files(&tmp, files, state, actor_state, config_toml);
+    if let Err(e) = written {
+        // A full disk: leave nothing half-written behind, and the older checkpoints as they are.
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
     }
-    if !actor_state.is_empty() {
-        write_atomic(&tmp.join(ACTOR_STATE), actor_state)?;
-    }
-    let json = serde_json::to_vec_pretty(state)
-        .map_err(|e| LearnerError::Checkpoint { path: tmp.display().to_string(), detail: e.to_string() })?;
-    write_atomic(&tmp.join(STATE), &json)?;
-    write_atomic(&tmp.join(CONFIG), config_toml.as_bytes())?;
     let dest = root.join(&name);
     if dest.exists() {
         // Same update count written twice (a final checkpoint right after a periodic one).
@@ -84,6 +90,91 @@ pub fn write(
     }
     prune(&root, keep)?;
     Ok(dest)
+}
+
+/// Writes every file of a checkpoint into `tmp`, the manifest last.
+fn write_files(
+    tmp: &Path,
+    files: &[(String, Vec<u8>)],
+    state: &RunState,
+    actor_state: &[u8],
+    config_toml: &str,
+) -> Result<()> {
+    let mut manifest = BTreeMap::new();
+    let mut put = |name: &str, bytes: &[u8]| -> Result<()> {
+        write_atomic(&tmp.join(name), bytes)?;
+        manifest.insert(name.to_string(), Entry { bytes: bytes.len() as u64, crc32c: crc32c::crc32c(bytes) });
+        Ok(())
+    };
+    for (name, bytes) in files {
+        if name.contains('/') || [STATE, CONFIG, ACTOR_STATE, MANIFEST].contains(&name.as_str()) {
+            return Err(LearnerError::Checkpoint {
+                path: tmp.display().to_string(),
+                detail: format!("invalid file name {name:?}"),
+            });
+        }
+        put(name, bytes)?;
+    }
+    if !actor_state.is_empty() {
+        put(ACTOR_STATE, actor_state)?;
+    }
+    let json = serde_json::to_vec_pretty(state)
+        .map_err(|e| LearnerError::Checkpoint { path: tmp.display().to_string(), detail: e.to_string() })?;
+    put(STATE, &json)?;
+    put(CONFIG, config_toml.as_bytes())?;
+    let manifest = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| LearnerError::Checkpoint { path: tmp.display().to_string(), detail: e.to_string() })?;
+    write_atomic(&tmp.join(MANIFEST), &manifest)?;
+    Ok(())
+}
+
+/// Checks every file the manifest of `dir` lists (none: a checkpoint of an older herd).
+fn verify(dir: &Path) -> Result<()> {
+    let path = dir.join(MANIFEST);
+    if !path.exists() {
+        return Ok(());
+    }
+    let bad = |detail: String| LearnerError::Checkpoint { path: dir.display().to_string(), detail };
+    let manifest: BTreeMap<String, Entry> =
+        serde_json::from_slice(&read_file(&path)?).map_err(|e| bad(format!("{MANIFEST}: {e}")))?;
+    for (name, want) in &manifest {
+        let bytes = std::fs::read(dir.join(name)).map_err(|e| bad(format!("{name}: {e}")))?;
+        if bytes.len() as u64 != want.bytes {
+            return Err(bad(format!(
+                "{name}: {} bytes, the manifest says {} (truncated?)",
+                bytes.len(),
+                want.bytes
+            )));
+        }
+        if crc32c::crc32c(&bytes) != want.crc32c {
+            return Err(bad(format!("{name}: its CRC-32C does not match the manifest's (damaged)")));
+        }
+    }
+    Ok(())
+}
+
+/// The newest checkpoint of `run_dir` that reads back intact, with the checkpoints skipped on
+/// the way (each with why); none when there is no checkpoint at all. An error when there are
+/// checkpoints but none is intact, naming each and what is wrong with it.
+pub fn newest_intact(run_dir: &Path) -> Result<Option<(PathBuf, Contents, Vec<(PathBuf, LearnerError)>)>> {
+    let all = list(run_dir)?;
+    let mut skipped = Vec::new();
+    for dir in all.iter().rev() {
+        match read(dir) {
+            Ok(c) => return Ok(Some((dir.clone(), c, skipped))),
+            Err(e) => skipped.push((dir.clone(), e)),
+        }
+    }
+    if skipped.is_empty() {
+        return Ok(None);
+    }
+    Err(LearnerError::Checkpoint {
+        path: checkpoints_dir(run_dir).display().to_string(),
+        detail: format!(
+            "no intact checkpoint to resume from: {}",
+            skipped.iter().map(|(_, e)| e.to_string()).collect::<Vec<_>>().join("; ")
+        ),
+    })
 }
 
 /// Complete checkpoints, oldest first.
@@ -117,8 +208,10 @@ fn prune(root: &Path, keep: usize) -> Result<()> {
     Ok(())
 }
 
-/// Reads a checkpoint directory: every algorithm file, the counters and the actor state.
+/// Reads a checkpoint directory, after checking it against its manifest: every algorithm
+/// file, the counters and the actor state.
 pub fn read(dir: &Path) -> Result<Contents> {
+    verify(dir)?;
     let src = dir.display().to_string();
     let json = read_file(&dir.join(STATE))?;
     let state: RunState = serde_json::from_slice(&json)
@@ -128,7 +221,7 @@ pub fn read(dir: &Path) -> Result<Contents> {
     for entry in std::fs::read_dir(dir).map_err(io_err(dir))? {
         let path = entry.map_err(io_err(dir))?.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()).map(str::to_string) else { continue };
-        if name == STATE || name == CONFIG || name.starts_with('.') {
+        if name == STATE || name == CONFIG || name == MANIFEST || name.starts_with('.') {
             continue;
         }
         let bytes = read_file(&path)?;

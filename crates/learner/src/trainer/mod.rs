@@ -224,7 +224,15 @@ impl Trainer {
         if self.algo.at_boundary()
             && self.last_ckpt.elapsed().as_secs_f64() >= self.cfg.learner.checkpoint_every_seconds
         {
-            self.save()?;
+            // A failed periodic checkpoint (a full disk) does not stop training: the older
+            // checkpoints stay as they were, the failure is logged and counted, and the next
+            // one is tried an interval later. Only the final checkpoint's failure is an error.
+            if let Err(e) = self.save() {
+                shared.live().checkpoint_failures += 1;
+                tracing::error!(
+                    "checkpoint failed; training goes on, the previous checkpoints are intact: {e}"
+                );
+            }
             self.last_ckpt = Instant::now();
         }
         if done {

@@ -123,6 +123,9 @@ pub struct LiveStats {
     pub lag_count: u64,
     /// The largest policy lag seen.
     pub lag_max: u64,
+    /// Periodic checkpoints that could not be written (a full disk), since this process
+    /// started.
+    pub checkpoint_failures: u64,
 }
 
 #[cfg(test)]
