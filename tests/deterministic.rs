@@ -38,13 +38,14 @@ fn run(cfg: &Path, run_dir: &Path, kill_at: Option<u64>) {
     assert!(actor.wait_exit(Duration::from_secs(30)).is_some(), "the actor did not stop at the end");
 }
 
-/// Every file of the newest checkpoint but `state.json` (wall-clock seconds differ).
+/// Every file of the newest checkpoint but `state.json` (wall-clock seconds differ) and
+/// `manifest.json` (it holds `state.json`'s checksum; `checkpoint::read` checks it).
 fn final_files(run_dir: &Path) -> BTreeMap<String, Vec<u8>> {
     let dir = herd_learner::trainer::checkpoint::list(run_dir).unwrap().pop().unwrap();
     std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| p.file_name().unwrap() != "state.json")
+        .filter(|p| p.file_name().unwrap() != "state.json" && p.file_name().unwrap() != "manifest.json")
         .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
         .collect()
 }

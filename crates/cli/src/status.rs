@@ -57,6 +57,10 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             "episodes": s.episodes, "queue_depth": s.queue_depth, "wall_seconds": s.wall_seconds, "finished": s.finished,
             "eval_mean_return": finite(s.eval_mean_return), "eval_env_steps": s.eval_env_steps,
             "best_eval_return": finite(s.best_eval_return), "unauthenticated_calls": s.unauthenticated_calls,
+            "open_connections": s.open_connections, "connections_refused": s.connections_refused,
+            "handshake_timeouts": s.handshake_timeouts, "inflight_bytes": s.inflight_bytes,
+            "sequence_gaps": s.sequence_gaps, "episodes_unverified": s.episodes_unverified,
+            "checkpoint_failures": s.checkpoint_failures,
         });
         println!("{v}");
     } else {
@@ -88,8 +92,15 @@ pub(crate) fn status_main(args: StatusArgs) -> Result<()> {
             s.rollouts_trained,
             s.rejected.iter().map(|r| (&r.reason, r.count)).collect::<Vec<_>>()
         );
-        if s.unauthenticated_calls > 0 {
-            println!("  calls refused for a missing or wrong token {}", s.unauthenticated_calls);
+        println!(
+            "  connections open {}   refused {}   handshake timeouts {}   in-flight bytes {}",
+            s.open_connections, s.connections_refused, s.handshake_timeouts, s.inflight_bytes
+        );
+        if s.unauthenticated_calls + s.sequence_gaps + s.episodes_unverified + s.checkpoint_failures > 0 {
+            println!(
+                "  calls refused for the token {}   sequence gaps {}   episodes unverified {}   checkpoint failures {}",
+                s.unauthenticated_calls, s.sequence_gaps, s.episodes_unverified, s.checkpoint_failures
+            );
         }
     }
     Ok(())
