@@ -217,6 +217,9 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
             .map_err(|e| LearnerError::Io { path: "herd-trainer thread".into(), source: e })?
     };
 
+    // Listening for SIGTERM/SIGINT starts here, before the address is announced: a signal that
+    // comes before the server first polls its shutdown future is not lost to the default action.
+    let signals = herd_wire::signal::Shutdown::listen();
     // On a signal the health service answers NOT_SERVING (the server as a whole and the
     // Learner service) for `server.shutdown_grace_seconds` before the server stops taking calls,
     // so that load balancers and readiness probes see the learner go before it is gone.
@@ -225,7 +228,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         let (stop_tx, mut stop_rx) = (stop_tx.clone(), stop_rx.clone());
         async move {
             tokio::select! {
-                _ = herd_wire::signal::shutdown_signal() => {
+                _ = signals.recv() => {
                     tracing::info!("signal received: final checkpoint and exit");
                     let _ = stop_tx.send(true);
                     health_reporter.set_not_serving::<pb::learner_server::LearnerServer<LearnerService>>().await;
