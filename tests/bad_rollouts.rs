@@ -596,6 +596,10 @@ struct Synthetic {
     one_action: bool,
     /// Episode ends are time-limit truncations.
     truncate: bool,
+    /// The reward says action 0 is good (+`rew`) and action 1 bad (−`rew`), and the
+    /// behaviour policy is honestly uniform (logits 0, log-probabilities ln ½): a client
+    /// teaching the policy one action.
+    teach: bool,
     ret: Vec<f64>,
     len: Vec<u32>,
 }
@@ -622,9 +626,14 @@ impl Synthetic {
         }
         let actions: Vec<i64> =
             (0..t * b).map(|_| if self.one_action { 0 } else { (f.next() & 1) as i64 }).collect();
-        let logp: Vec<f32> = (0..t * b).map(|_| f.uniform(self.logp.0, self.logp.1)).collect();
-        let logits: Vec<f32> = (0..t * b * 2).map(|_| f.uniform(-3.0, 3.0)).collect();
-        let rewards: Vec<f32> = (0..t * b).map(|_| f.uniform(-self.rew, self.rew)).collect();
+        let mut logp: Vec<f32> = (0..t * b).map(|_| f.uniform(self.logp.0, self.logp.1)).collect();
+        let mut logits: Vec<f32> = (0..t * b * 2).map(|_| f.uniform(-3.0, 3.0)).collect();
+        let mut rewards: Vec<f32> = (0..t * b).map(|_| f.uniform(-self.rew, self.rew)).collect();
+        if self.teach {
+            logp.fill(-std::f32::consts::LN_2);
+            logits.fill(0.0);
+            rewards = actions.iter().map(|&a| if a == 0 { self.rew } else { -self.rew }).collect();
+        }
         let ends: Vec<bool> = (0..t * b).map(|_| f.uniform(0.0, 1.0) < self.p_end).collect();
         // Time-limit truncations (with final observations) instead of terminations.
         let (terminated, truncated) = if self.truncate {
@@ -673,11 +682,23 @@ impl Synthetic {
     }
 }
 
+/// The last `metrics.csv` row's value of `column`.
+fn last_metric(run: &std::path::Path, column: &str) -> f64 {
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let i = header.iter().position(|h| *h == column).unwrap();
+    lines.last().unwrap().split(',').nth(i).unwrap().parse().unwrap()
+}
+
 /// Finding 7 of the hostile-client audit (a real actor that never recovered after a fuzzing
-/// phase): 2 500 synthetic rollouts that the learner accepts, in five kinds — moderate;
+/// phase): 1 500 synthetic rollouts that the learner accepts, in five kinds — moderate;
 /// velocities of ±1e30; behaviour log-probabilities of ±1e30; rewards of ±1e30 with every
-/// action 0; time-limit truncations with extreme final observations — and then a real actor,
-/// which must still solve CartPole (mean of 20 episodes ≥ 475) within 60 s.
+/// action 0; time-limit truncations with extreme final observations — then 1 500 that teach the
+/// policy one action (reward +1 for action 0, −1 for action 1, an honest uniform behaviour
+/// policy), which collapse its entropy (measured from `metrics.csv`: below 0.05 nats, from
+/// ln 2 ≈ 0.69); then a real actor, which must still bring CartPole to solved (mean of 20
+/// episodes ≥ 475) within 60 s.
 #[test]
 fn after_synthetic_rollouts_a_real_actor_still_solves() {
     let dir = temp_dir("poison");
@@ -690,11 +711,12 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
     let join =
         rt.block_on(c.join(pb::JoinRequest::new("fuzz".into(), "f".into(), &info))).unwrap().into_inner();
     let kinds = [
-        (10.0, (-5.0, 0.0), 1.0, 0.05, false, false),
-        (1e30, (-5.0, 0.0), 1.0, 0.05, false, false),
-        (10.0, (-1e30, 1e30), 1.0, 0.05, false, false),
-        (10.0, (-0.7, -0.69), 1e30, 0.05, true, false),
-        (1e30, (-5.0, 0.0), 1e30, 0.3, false, true),
+        (10.0, (-5.0, 0.0), 1.0, 0.05, false, false, false, 300),
+        (1e30, (-5.0, 0.0), 1.0, 0.05, false, false, false, 300),
+        (10.0, (-1e30, 1e30), 1.0, 0.05, false, false, false, 300),
+        (10.0, (-0.7, -0.69), 1e30, 0.05, true, false, false, 300),
+        (1e30, (-5.0, 0.0), 1e30, 0.3, false, true, false, 300),
+        (1.0, (0.0, 0.0), 1.0, 0.02, false, false, true, 1500),
     ];
     let mut accepted = 0;
     let mut seq = 0;
@@ -707,26 +729,38 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
         p_end: 0.0,
         one_action: false,
         truncate: false,
+        teach: false,
         ret: vec![0.0; 16],
         len: vec![0; 16],
     };
-    for &(vel, logp, rew, p_end, one_action, truncate) in &kinds {
-        (syn.vel, syn.logp, syn.rew, syn.p_end, syn.one_action, syn.truncate) =
-            (vel, logp, rew, p_end, one_action, truncate);
-        for _ in 0..500 {
+    for &(vel, logp, rew, p_end, one_action, truncate, teach, count) in &kinds {
+        (syn.vel, syn.logp, syn.rew, syn.p_end, syn.one_action, syn.truncate, syn.teach) =
+            (vel, logp, rew, p_end, one_action, truncate, teach);
+        for _ in 0..count {
             let version = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().policy_version;
             let r = syn.rollout(join.actor_id, &join.session, &join.run_id, seq, version);
             seq += 1;
             accepted += send(&rt, &mut c, r).unwrap().accepted as u32;
         }
     }
-    assert!(accepted >= 2400, "the synthetic rollouts were accepted: {accepted} of 2500");
-    let _actor = start_actor(&url, &[]);
-    wait_for(
-        Duration::from_secs(60),
-        "the real actor to solve CartPole after the synthetic rollouts",
-        || rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().mean_return_last20 >= 475.0,
+    assert!(accepted >= 2900, "the synthetic rollouts were accepted: {accepted} of 3000");
+    std::thread::sleep(Duration::from_millis(1500));
+    let entropy = last_metric(&run, "entropy");
+    eprintln!(
+        "entropy after the synthetic rollouts: {entropy:.3e} nats (uniform: {:.3})",
+        std::f64::consts::LN_2
     );
+    assert!(entropy < 0.05, "the teaching rollouts collapsed the policy: entropy {entropy}");
+    let _actor = start_actor(&url, &[]);
+    let started = std::time::Instant::now();
+    let solved = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().mean_return_last20 >= 475.0
+    });
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let tail: Vec<&str> = csv.lines().rev().take(8).collect();
+    assert!(solved, "the real actor did not solve within 60 s; metrics.csv ends {tail:#?}");
+    eprintln!("solved {:.1} s after the real actor started", started.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -760,6 +794,7 @@ fn sixty_seconds_of_hostile_clients_while_actors_train() {
         p_end: 0.0,
         one_action: false,
         truncate: false,
+        teach: false,
         ret: vec![0.0; 16],
         len: vec![0; 16],
     };

@@ -1,9 +1,12 @@
 //! The Python tests' setup: a Python venv with the pinned packages of
 //! `python/requirements.txt` (`HERD_PYTHON_VENV`, or one made under `target/python-venv`), and
-//! in `target/python-bridge` with the `python` profile (so that each reuses the other's
-//! artifacts) either a `herd` built with `--features python` (the Gymnasium bridge's tests) or
-//! the `herd` Python package's wheel, built by maturin and installed into the venv (the
-//! package's tests). Both are no-ops when up to date.
+//! in the workspace's own target directory and profile (`dev`, whose settings are the test
+//! profile's), so that both are built on the test build's compiled Candle and tonic, either a
+//! `herd` built with `--features python` (the Gymnasium bridge's tests; copied to
+//! `target/python-bridge/herd`) or the `herd` Python package's wheel, built by maturin and
+//! installed into the venv (the package's tests). Both are no-ops when up to date. (`cargo
+//! test` does not hold the target directory's lock while tests run, so these nested builds do
+//! not wait on it.)
 //!
 //! Without a CPython whose shared libpython exists, the tests print `SKIPPED:` and the reason
 //! — unless `HERD_REQUIRE_PYTHON=1` (as `.ci/run` sets where it finds one), where that is a
@@ -78,9 +81,7 @@ fn target_dir() -> PathBuf {
     if target.is_absolute() { target } else { root.join(target) }
 }
 
-/// Where the bridge's `herd` and the package's wheel are built, with the `python` profile (the
-/// test profile's optimisation without debug information), so that each reuses what the other
-/// built.
+/// Where the bridge's `herd` is copied and the package's wheel is written.
 fn python_target() -> PathBuf {
     target_dir().join("python-bridge")
 }
@@ -88,26 +89,29 @@ fn python_target() -> PathBuf {
 fn setup() -> Result<Bridge, String> {
     let py = python()?;
     let root = repo();
-    let bridge_target = python_target();
+    let out = python_target();
+    std::fs::create_dir_all(&out).unwrap();
+    // The build puts the Python-enabled `herd` where the test build's `herd` is
+    // (target/debug/herd, which the other test binaries run): keep that one aside and put it
+    // back afterwards (renames: cargo's own copy in target/debug/deps is not touched).
+    let uplifted = target_dir().join("debug/herd");
+    let kept = out.join("herd-without-python");
+    let _ = std::fs::remove_file(&kept);
+    let had = std::fs::hard_link(&uplifted, &kept).is_ok();
     let status = cargo()
         .current_dir(&root)
         .env("PYO3_PYTHON", &py)
-        .args([
-            "build",
-            "--locked",
-            "--profile",
-            "python",
-            "-p",
-            "herd-cli",
-            "--features",
-            "python",
-            "--target-dir",
-        ])
-        .arg(&bridge_target)
+        .args(["build", "--locked", "-p", "herd-cli", "--features", "python", "--target-dir"])
+        .arg(target_dir())
         .status()
         .expect("running cargo");
+    let herd = out.join("herd");
+    let copied = status.success() && std::fs::copy(&uplifted, &herd).is_ok();
+    if had {
+        std::fs::rename(&kept, &uplifted).unwrap();
+    }
     assert!(status.success(), "building herd with --features python failed ({status})");
-    let herd = bridge_target.join("python/herd");
+    assert!(copied, "copying {} to {}", uplifted.display(), herd.display());
     Ok(Bridge { herd, venv: venv(&py) })
 }
 
@@ -138,8 +142,8 @@ fn venv(py: &str) -> PathBuf {
     }
 }
 
-/// The `herd` Python package's wheel, built by maturin (from the venv) into the Python target
-/// directory and installed into the venv; returns the venv. `Err(why)` where no CPython is
+/// The `herd` Python package's wheel, built by maturin (from the venv; the `dev` profile, in the
+/// workspace's target directory) and installed into the venv; returns the venv. `Err(why)` where no CPython is
 /// found (the caller decides whether that skips or fails).
 fn setup_package() -> Result<PathBuf, String> {
     let py = python()?;
@@ -150,8 +154,8 @@ fn setup_package() -> Result<PathBuf, String> {
     let status = without_cargo_env(Command::new(venv.join("bin/maturin")))
         .current_dir(&root)
         .env("CARGO", env!("CARGO"))
-        .env("CARGO_TARGET_DIR", python_target())
-        .args(["build", "--locked", "--profile", "python", "-m", "crates/py/Cargo.toml", "--interpreter"])
+        .env("CARGO_TARGET_DIR", target_dir())
+        .args(["build", "--locked", "--profile", "dev", "-m", "crates/py/Cargo.toml", "--interpreter"])
         .arg(venv.join("bin/python"))
         .arg("--out")
         .arg(&wheels)
