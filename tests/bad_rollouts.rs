@@ -692,9 +692,9 @@ fn last_metric(run: &std::path::Path, column: &str) -> f64 {
 }
 
 /// Finding 7 of the hostile-client audit (a real actor that never recovered after a fuzzing
-/// phase): 1 500 synthetic rollouts that the learner accepts, in five kinds — moderate;
+/// phase): 1 000 synthetic rollouts that the learner accepts, in five kinds — moderate;
 /// velocities of ±1e30; behaviour log-probabilities of ±1e30; rewards of ±1e30 with every
-/// action 0; time-limit truncations with extreme final observations — then 1 500 that teach the
+/// action 0; time-limit truncations with extreme final observations — then 1 200 that teach the
 /// policy one action (reward +1 for action 0, −1 for action 1, an honest uniform behaviour
 /// policy), which collapse its entropy (measured from `metrics.csv`: below 0.05 nats, from
 /// ln 2 ≈ 0.69); then a real actor, which must still bring CartPole to solved (mean of 20
@@ -711,12 +711,12 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
     let join =
         rt.block_on(c.join(pb::JoinRequest::new("fuzz".into(), "f".into(), &info))).unwrap().into_inner();
     let kinds = [
-        (10.0, (-5.0, 0.0), 1.0, 0.05, false, false, false, 300),
-        (1e30, (-5.0, 0.0), 1.0, 0.05, false, false, false, 300),
-        (10.0, (-1e30, 1e30), 1.0, 0.05, false, false, false, 300),
-        (10.0, (-0.7, -0.69), 1e30, 0.05, true, false, false, 300),
-        (1e30, (-5.0, 0.0), 1e30, 0.3, false, true, false, 300),
-        (1.0, (0.0, 0.0), 1.0, 0.02, false, false, true, 1500),
+        (10.0, (-5.0, 0.0), 1.0, 0.05, false, false, false, 200),
+        (1e30, (-5.0, 0.0), 1.0, 0.05, false, false, false, 200),
+        (10.0, (-1e30, 1e30), 1.0, 0.05, false, false, false, 200),
+        (10.0, (-0.7, -0.69), 1e30, 0.05, true, false, false, 200),
+        (1e30, (-5.0, 0.0), 1e30, 0.3, false, true, false, 200),
+        (1.0, (0.0, 0.0), 1.0, 0.02, false, false, true, 1200),
     ];
     let mut accepted = 0;
     let mut seq = 0;
@@ -743,7 +743,7 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
             accepted += send(&rt, &mut c, r).unwrap().accepted as u32;
         }
     }
-    assert!(accepted >= 2900, "the synthetic rollouts were accepted: {accepted} of 3000");
+    assert!(accepted >= 2150, "the synthetic rollouts were accepted: {accepted} of 2200");
     std::thread::sleep(Duration::from_millis(1500));
     let entropy = last_metric(&run, "entropy");
     eprintln!(

@@ -227,6 +227,14 @@ impl TrainConfig {
         }
         c.section("learner", |c| self.learner.check(c));
         c.section("server", |c| self.server.check(c));
+        // Each of the run's actors holds a rollout stream: a cap below their number would
+        // refuse some of them (RESOURCE_EXHAUSTED) for the whole run.
+        c.require(
+            self.server.max_rollout_streams >= self.actors.count,
+            "server.max_rollout_streams",
+            self.server.max_rollout_streams,
+            format_args!("≥ actors.count ({})", self.actors.count),
+        );
         c.section("eval", |c| self.eval.check(c, &self.env_id));
         c.finish()
     }
@@ -318,6 +326,15 @@ mod tests {
     use super::*;
 
     const MINIMAL: &str = "algo = \"impala\"\nenv_id = \"CartPole-v1\"\nseed = 1\ntotal_env_steps = 1000\n";
+
+    #[test]
+    fn the_rollout_stream_cap_admits_every_actor_of_the_run() {
+        let sets = ["actors.count=8".to_string(), "server.max_rollout_streams=4".to_string()];
+        let e = TrainConfig::parse(MINIMAL, &sets).unwrap_err().to_string();
+        assert!(e.contains("server.max_rollout_streams = 4") && e.contains("≥ actors.count (8)"), "{e}");
+        let sets = ["actors.count=8".to_string(), "server.max_rollout_streams=8".to_string()];
+        TrainConfig::parse(MINIMAL, &sets).unwrap();
+    }
 
     #[test]
     fn env_is_filled_for_built_ins_and_required_otherwise() {

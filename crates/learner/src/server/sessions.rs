@@ -10,8 +10,10 @@
 //! ([`super::episodes`]).
 //!
 //! Memory stays bounded: at most [`MAX_SESSIONS`] sessions are kept, and a `Join` beyond that
-//! evicts the session that has been quiet longest (its actor, if it is still alive, is refused
-//! and joins again).
+//! evicts the oldest session that has not sent a rollout yet — so that a flood of `Join`s
+//! evicts its own sessions, not the actors that are training — or, where every session has,
+//! the one that has been quiet longest (its actor, if it is still alive, is refused and joins
+//! again).
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -62,9 +64,10 @@ impl Sessions {
         let secret = format!("{:032x}", rand::random::<u128>());
         let mut map = self.inner.lock().unwrap_or_else(|p| p.into_inner());
         if map.len() >= MAX_SESSIONS
-            && let Some(oldest) = map.iter().min_by_key(|(_, s)| s.last_seen).map(|(id, _)| *id)
+            && let Some(evict) =
+                map.iter().min_by_key(|(_, s)| (s.next.is_some(), s.last_seen)).map(|(id, _)| *id)
         {
-            map.remove(&oldest);
+            map.remove(&evict);
         }
         map.insert(
             actor_id,
@@ -183,5 +186,27 @@ mod tests {
             .filter(|&id| s.check(id, "x", 0).unwrap_err().reason == "unknown_session")
             .count();
         assert_eq!(gone, 1, "one quiet session made room");
+    }
+
+    #[test]
+    fn a_flood_of_joins_evicts_its_own_sessions_not_a_training_actor() {
+        let s = Sessions::default();
+        let training = s.issue(0);
+        s.check(0, &training, 0).unwrap();
+        let idle = s.issue(1);
+        for id in 2..3 * MAX_SESSIONS as u64 {
+            s.issue(id);
+        }
+        assert_eq!(s.len(), MAX_SESSIONS);
+        assert_eq!(
+            s.check(0, &training, 1),
+            Ok(Sequence::New { gap: 0 }),
+            "the training actor keeps its session"
+        );
+        assert_eq!(
+            s.check(1, &idle, 0).unwrap_err().reason,
+            "unknown_session",
+            "a session that never sent went"
+        );
     }
 }

@@ -282,8 +282,8 @@ pub struct ServerConfig {
     /// Concurrent HTTP/2 streams per connection (an actor uses three: rollouts, weights,
     /// status).
     pub max_streams_per_connection: u32,
-    /// Open rollout streams at most, over all connections (a few per expected actor); one more
-    /// is refused with RESOURCE_EXHAUSTED.
+    /// Open rollout streams at most, over all connections (a few per expected actor, and at
+    /// least `actors.count`); one more is refused with RESOURCE_EXHAUSTED.
     pub max_rollout_streams: u32,
     /// A rollout stream that sends no rollout within this many seconds of opening is closed
     /// with DEADLINE_EXCEEDED.
