@@ -626,14 +626,16 @@ impl Synthetic {
         }
         let actions: Vec<i64> =
             (0..t * b).map(|_| if self.one_action { 0 } else { (f.next() & 1) as i64 }).collect();
-        let mut logp: Vec<f32> = (0..t * b).map(|_| f.uniform(self.logp.0, self.logp.1)).collect();
-        let mut logits: Vec<f32> = (0..t * b * 2).map(|_| f.uniform(-3.0, 3.0)).collect();
-        let mut rewards: Vec<f32> = (0..t * b).map(|_| f.uniform(-self.rew, self.rew)).collect();
-        if self.teach {
-            logp.fill(-std::f32::consts::LN_2);
-            logits.fill(0.0);
-            rewards = actions.iter().map(|&a| if a == 0 { self.rew } else { -self.rew }).collect();
-        }
+        let (logp, logits, rewards): (Vec<f32>, Vec<f32>, Vec<f32>) = if self.teach {
+            let rewards = actions.iter().map(|&a| if a == 0 { self.rew } else { -self.rew }).collect();
+            (vec![-std::f32::consts::LN_2; t * b], vec![0.0; t * b * 2], rewards)
+        } else {
+            (
+                (0..t * b).map(|_| f.uniform(self.logp.0, self.logp.1)).collect(),
+                (0..t * b * 2).map(|_| f.uniform(-3.0, 3.0)).collect(),
+                (0..t * b).map(|_| f.uniform(-self.rew, self.rew)).collect(),
+            )
+        };
         let ends: Vec<bool> = (0..t * b).map(|_| f.uniform(0.0, 1.0) < self.p_end).collect();
         // Time-limit truncations (with final observations) instead of terminations.
         let (terminated, truncated) = if self.truncate {
@@ -753,13 +755,11 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
     assert!(entropy < 0.05, "the teaching rollouts collapsed the policy: entropy {entropy}");
     let _actor = start_actor(&url, &[]);
     let started = std::time::Instant::now();
-    let solved = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().mean_return_last20 >= 475.0
-    });
-    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
-    let tail: Vec<&str> = csv.lines().rev().take(8).collect();
-    assert!(solved, "the real actor did not solve within 60 s; metrics.csv ends {tail:#?}");
+    wait_for(
+        Duration::from_secs(60),
+        "the real actor to solve CartPole after the synthetic rollouts",
+        || rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().mean_return_last20 >= 475.0,
+    );
     eprintln!("solved {:.1} s after the real actor started", started.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
 }
