@@ -38,6 +38,7 @@ fn good(run_id: &str, version: u64) -> pb::Rollout {
         truncated_final_obs: vec![],
         episodes: vec![],
         actor_state: vec![],
+        initial_core_state: vec![],
     };
     to_wire(&r, run_id, o)
 }
@@ -679,6 +680,7 @@ impl Synthetic {
             truncated_final_obs: final_obs,
             episodes: vec![],
             actor_state: vec![],
+            initial_core_state: vec![],
         };
         pb::Rollout { session: session.into(), episodes, ..to_wire(&r, run_id, o) }
     }

@@ -1,5 +1,6 @@
 //! Deterministic mode (`learner.deterministic`, one actor that waits for each new weights
-//! version), for impala, ppo, dqn and sac, through real learner and actor processes:
+//! version), for impala, ppo, dqn and sac, and recurrent (LSTM) impala and ppo, through real
+//! learner and actor processes:
 //!
 //! - the same seed gives bit-identical checkpoints (parameters, optimiser, replay buffer, RNG);
 //! - a learner killed with `kill -9` and resumed from its checkpoint ends with exactly the
@@ -144,4 +145,16 @@ fn sac_with_pink_noise_is_deterministic_and_resumes_exactly() {
         "total_env_steps = 2400\n[sac]\naction_noise = \"pink\"\n[replay]\nlearning_starts = 800\nbatch_size = 64",
         1_600,
     );
+}
+
+/// A recurrent policy: the actors' LSTM state travels in the actor snapshot, so a resumed
+/// actor carries on from the state it had, and the run's files match an uninterrupted one.
+#[test]
+fn recurrent_impala_is_deterministic_and_resumes_exactly() {
+    check("impala-lstm", "cartpolenovel-impala-lstm", "total_env_steps = 30000", 12_000);
+}
+
+#[test]
+fn recurrent_ppo_is_deterministic_and_resumes_exactly() {
+    check("ppo-lstm", "pendulumnovel-ppo-lstm", "total_env_steps = 12000", 5_000);
 }

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use herd_core::env::VectorEnv;
 use herd_core::noise::{DEFAULT_OCTAVES, PinkNoise};
-use herd_core::policy::{ActBatch, Behaviour, Exploration, random_actions};
+use herd_core::policy::{ActBatch, Behaviour, CoreState, Exploration, random_actions};
 use herd_core::rollout::Rollout;
 use herd_core::{HerdError, HerdRng, Space};
 use herd_wire::{pb, rollout_to_wire};
@@ -30,6 +30,9 @@ struct ActorSnapshot {
     /// The pink-noise generator's state (pink exploration only).
     #[serde(default)]
     noise: Option<PinkNoise>,
+    /// A recurrent policy's core state, carried into the next unroll.
+    #[serde(default)]
+    core: Option<CoreState>,
 }
 
 /// Collects rollouts until told to stop or the session ends.
@@ -51,8 +54,10 @@ pub(crate) fn stepping_loop(
     // Pink exploration: one 1/f stream per environment and action dimension.
     let mut pink = (join.action_noise() == pb::ActionNoise::Pink && space.is_continuous())
         .then(|| PinkNoise::new(b * space.flat_dim(), DEFAULT_OCTAVES, &mut rng));
+    let mut resumed_core = None;
     if !join.resume_state.is_empty() {
         let snap: ActorSnapshot = serde_json::from_slice(&join.resume_state)?;
+        resumed_core = snap.core;
         venv.restore(snap.venv)?;
         rng = snap.rng;
         random_steps_left = snap.random_steps_left;
@@ -75,6 +80,15 @@ pub(crate) fn stepping_loop(
         Space::Box { .. } => 0,
     };
     let mut act = ActBatch::default();
+    // A recurrent policy's state: one (h, c) per environment, zero at the first episode,
+    // carried across unrolls and weight updates.
+    if let Some(hd) = policy.core_hidden() {
+        let core = resumed_core.unwrap_or_else(|| CoreState::zeros(b, hd));
+        if core.b != b || core.hidden != hd {
+            return Err(ActorError::Mismatch { what: "core state", env_id: join.env_id.clone() });
+        }
+        act.core = Some(core);
+    }
     // One set of buffers, cleared for each unroll (no allocation per rollout once warm).
     let mut r = Rollout { actor_id: join.actor_id, sequence, ..Rollout::with_capacity(t, b, o, &space) };
     let mut first_unroll = true;
@@ -127,6 +141,10 @@ pub(crate) fn stepping_loop(
         r.policy_version = version;
         r.sequence = sequence;
         r.clear();
+        match &act.core {
+            Some(core) => core.write_flat(&mut r.initial_core_state),
+            None => r.initial_core_state.clear(),
+        }
         for _ in 0..t {
             r.obs.extend_from_slice(venv.obs());
             let noise = pink.as_mut().map(|p| p.next(&mut rng));
@@ -145,6 +163,7 @@ pub(crate) fn stepping_loop(
                 }
             }
             r.step(venv.as_mut(), &act)?;
+            act.end_episodes(venv.terminated(), venv.truncated());
         }
         r.obs.extend_from_slice(venv.obs());
         sequence += 1;
@@ -157,6 +176,7 @@ pub(crate) fn stepping_loop(
                         random_steps_left,
                         next_sequence: sequence,
                         noise: pink.clone(),
+                        core: act.core.clone(),
                     };
                     serde_json::to_vec(&snap)?
                 }

@@ -36,7 +36,7 @@ pub enum ActorError {
     /// The learner's policy or weights do not fit the environment the actor built.
     #[error("the learner's {what} does not fit {env_id}")]
     Mismatch {
-        /// `policy` or `weights`.
+        /// `policy`, `weights` or `core state`.
         what: &'static str,
         /// The environment.
         env_id: String,

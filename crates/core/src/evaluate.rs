@@ -50,6 +50,7 @@ pub fn evaluate_policy(
         } else {
             venv.step(Actions::Discrete(&act.discrete))?;
         }
+        act.end_episodes(venv.terminated(), venv.truncated());
         for e in venv.completed_episodes() {
             done[e.env].get_or_insert(e.episode_return);
         }

@@ -40,6 +40,9 @@ pub struct Rollout {
     pub episodes: Vec<(f64, u32)>,
     /// Deterministic mode: the actor's state after this unroll (JSON; empty otherwise).
     pub actor_state: Vec<u8>,
+    /// Recurrent policies: `[2 × b × H]` the core's `h` then `c` before step 0 (empty for
+    /// feed-forward policies).
+    pub initial_core_state: Vec<f32>,
 }
 
 /// The actions of a rollout (owned, time-major; the env layer's borrowed batch is
@@ -80,6 +83,7 @@ impl Rollout {
             truncated_final_obs: Vec::new(),
             episodes: Vec::new(),
             actor_state: Vec::new(),
+            initial_core_state: Vec::new(),
         }
     }
 

@@ -1,11 +1,18 @@
-//! Candle policies: distributions against closed forms, file round trips and mismatch errors.
+//! Candle policies: distributions against closed forms, file round trips and mismatch errors;
+//! the LSTM core against PyTorch's `LSTMCell` (`reference/lstm_cases.json`, values and autograd
+//! gradients) and a recurrent actor-critic's gradients against finite differences.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use candle_core::{DType, Device, Tensor};
+mod common;
+
+use candle_core::{DType, Device, Tensor, Var};
 use herd_core::Space;
 use herd_core::normalizer::RunningMeanStd;
-use herd_core::policy::{ActBatch, Activation, ActorCritic, PolicySpec, QNetSpec, QNetwork};
+use herd_core::policy::{
+    ActBatch, Activation, ActorCritic, CoreState, LstmCell, PolicySpec, QNetSpec, QNetwork, RecurrentKind,
+    RecurrentSpec,
+};
 use rand::SeedableRng;
 
 const TOL: f64 = 1e-5;
@@ -219,4 +226,212 @@ fn invalid_specs_are_errors() {
     let mut out = ActBatch::default();
     let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
     assert!(p.act(&[0.0; 5], &mut rng, false, &mut out).is_err());
+}
+
+fn var(v: &serde_json::Value, shape: &[usize]) -> Var {
+    let (data, _) = if v.as_array().is_some_and(|a| a.first().is_some_and(|r| r.is_array())) {
+        common::f64s_2d(v)
+    } else {
+        (common::f64s(v), 1)
+    };
+    let data: Vec<f32> = data.iter().map(|&x| x as f32).collect();
+    Var::from_vec(data, shape, &Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f64> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f64::from).collect()
+}
+
+/// Every case of the PyTorch file: h and c after every step, and the gradients of
+/// Σ g_h·h + Σ g_c·c with respect to the four weights, the inputs and the initial state.
+#[test]
+fn lstm_matches_pytorch_lstm_cell_values_and_gradients() {
+    let doc = common::load("lstm_cases.json");
+    let cases = common::cases(&doc);
+    assert!(!cases.is_empty());
+    let mut failures = Vec::new();
+    let (mut worst_value, mut worst_grad) = (0.0f64, 0.0f64);
+    for (ci, c) in cases.iter().enumerate() {
+        let n = |k: &str| c[k].as_u64().unwrap() as usize;
+        let (input, hd, b, steps) = (n("input"), n("hidden"), n("batch"), n("steps"));
+        let w_ih = var(&c["weight_ih"], &[4 * hd, input]);
+        let w_hh = var(&c["weight_hh"], &[4 * hd, hd]);
+        let b_ih = var(&c["bias_ih"], &[4 * hd]);
+        let b_hh = var(&c["bias_hh"], &[4 * hd]);
+        let x = var(&c["x"], &[steps * b, input]);
+        let h0 = var(&c["h0"], &[b, hd]);
+        let c0 = var(&c["c0"], &[b, hd]);
+        let starts = common::bools(&c["starts"]);
+        let cell = LstmCell::from_tensors(
+            w_ih.as_tensor().clone(),
+            w_hh.as_tensor().clone(),
+            b_ih.as_tensor().clone(),
+            b_hh.as_tensor().clone(),
+        )
+        .unwrap();
+        let (h, cs) = cell.unroll(x.as_tensor(), h0.as_tensor(), c0.as_tensor(), &starts).unwrap();
+        let g_h = var(&c["g_h"], &[steps * b, hd]);
+        let g_c = var(&c["g_c"], &[steps * b, hd]);
+        let loss = ((&h * g_h.as_tensor()).unwrap().sum_all().unwrap()
+            + (&cs * g_c.as_tensor()).unwrap().sum_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let mut check = |what: String, got: Vec<f64>, want: Vec<f64>, abs: f64, rel: f64, worst: &mut f64| {
+            if got.len() != want.len() {
+                failures.push(format!("case {ci} {what}: {} values, want {}", got.len(), want.len()));
+                return;
+            }
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                *worst = worst.max((g - w).abs() / (1.0 + w.abs()));
+                if (g - w).abs() > abs + rel * w.abs() {
+                    failures.push(format!("case {ci} {what}[{i}]: {g} vs PyTorch {w}"));
+                    return;
+                }
+            }
+        };
+        check("h".into(), values(&h), common::f64s_2d(&c["h"]).0, 2e-5, 1e-4, &mut worst_value);
+        check("c".into(), values(&cs), common::f64s_2d(&c["c"]).0, 2e-5, 1e-4, &mut worst_value);
+        for (name, v) in [
+            ("weight_ih", &w_ih),
+            ("weight_hh", &w_hh),
+            ("bias_ih", &b_ih),
+            ("bias_hh", &b_hh),
+            ("x", &x),
+            ("h0", &h0),
+            ("c0", &c0),
+        ] {
+            let want = &c["grad"][name];
+            let want = if want[0].is_array() { common::f64s_2d(want).0 } else { common::f64s(want) };
+            let got = grads.get(v.as_tensor()).map(values).unwrap_or_default();
+            check(format!("grad {name}"), got, want, 1e-4, 5e-4, &mut worst_grad);
+        }
+    }
+    eprintln!(
+        "{} LSTM cases: worst |Δ|/(1+|want|) {worst_value:.2e} (h, c), {worst_grad:.2e} (gradients)",
+        cases.len()
+    );
+    common::report(&failures, cases.len());
+}
+
+fn recurrent_spec(space: Space) -> PolicySpec {
+    PolicySpec {
+        hidden: vec![5],
+        shared_torso: false,
+        recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: 4 }),
+        ..PolicySpec::new(3, space)
+    }
+}
+
+/// Central differences of a scalar of the recurrent policy's whole unroll (heads and values,
+/// through the torso, the state masking and every LSTM step) against Candle's backward pass,
+/// for every parameter element.
+#[test]
+fn recurrent_actor_critic_gradients_match_finite_differences() {
+    let p = ActorCritic::new(recurrent_spec(Space::Discrete { n: 2 }), 3).unwrap();
+    let (steps, b, hd) = (5, 2, 4);
+    let obs = Tensor::from_vec(obs_batch(steps * b, 3), (steps * b, 3), &Device::Cpu).unwrap();
+    let mut initial = CoreState::zeros(b, hd);
+    initial.h.iter_mut().enumerate().for_each(|(i, x)| *x = (i as f32 * 0.3).sin() * 0.5);
+    initial.c.iter_mut().enumerate().for_each(|(i, x)| *x = (i as f32 * 0.7).cos());
+    let starts = [false, false, false, true, false, false, true, true, false, false];
+    let gh: Vec<f32> = (0..steps * b * 2).map(|i| ((i * 37) % 11) as f32 / 5.0 - 1.0).collect();
+    let gv: Vec<f32> = (0..steps * b).map(|i| ((i * 13) % 7) as f32 / 3.0 - 1.0).collect();
+    let gh = Tensor::from_vec(gh, (steps * b, 2), &Device::Cpu).unwrap();
+    let gv = Tensor::from_vec(gv, steps * b, &Device::Cpu).unwrap();
+    let loss = |p: &ActorCritic| {
+        let out = p.forward_sequence(&obs, &initial, &starts).unwrap();
+        ((out.head * &gh).unwrap().sum_all().unwrap() + (out.value * &gv).unwrap().sum_all().unwrap())
+            .unwrap()
+    };
+    let grads = loss(&p).backward().unwrap();
+    let eps = 1e-2f32;
+    let (mut checked, mut failures) = (0, Vec::new());
+    for (name, v) in p.params().iter() {
+        let analytic = values(grads.get(v.as_tensor()).unwrap());
+        let base = v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for i in 0..base.len() {
+            let at = |d: f32| {
+                let mut w = base.clone();
+                w[i] += d;
+                v.set(&Tensor::from_vec(w, v.as_tensor().shape(), &Device::Cpu).unwrap()).unwrap();
+                loss(&p).to_scalar::<f32>().unwrap() as f64
+            };
+            let numeric = (at(eps) - at(-eps)) / (2.0 * eps as f64);
+            v.set(&Tensor::from_vec(base.clone(), v.as_tensor().shape(), &Device::Cpu).unwrap()).unwrap();
+            checked += 1;
+            if (numeric - analytic[i]).abs() > 3e-3 + 2e-2 * analytic[i].abs() {
+                failures
+                    .push(format!("{name}[{i}]: backward {} vs finite difference {numeric}", analytic[i]));
+            }
+        }
+    }
+    assert!(checked > 200, "{checked} parameters checked");
+    assert!(
+        failures.is_empty(),
+        "{} of {checked} gradients differ:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+}
+
+/// Acting step by step carries the state exactly as the learner's unroll computes it, and
+/// zeroing a row after its episode ends is the unroll's start flag.
+#[test]
+fn acting_step_by_step_is_the_learners_unroll() {
+    for space in [Space::Discrete { n: 3 }, Space::uniform_box(-1.0, 1.0, 2)] {
+        let p = ActorCritic::new(recurrent_spec(space), 9).unwrap();
+        let (steps, b) = (6, 3);
+        let raw = obs_batch(steps * b, 3);
+        let mut act = ActBatch::default();
+        let mut rng = herd_core::HerdRng::seed_from_u64(1);
+        let mut starts = vec![false; steps * b];
+        let (mut heads, mut vals) = (Vec::new(), Vec::new());
+        for s in 0..steps {
+            p.act(&raw[s * b * 3..(s + 1) * b * 3], &mut rng, false, &mut act).unwrap();
+            heads.extend_from_slice(&act.head);
+            vals.extend_from_slice(&act.values);
+            // Environment 1 ends its episode after step 2, environment 2 after step 4.
+            let ended: Vec<bool> = (0..b).map(|j| (j == 1 && s == 2) || (j == 2 && s == 4)).collect();
+            act.end_episodes(&ended, &vec![false; b]);
+            if s + 1 < steps {
+                for (j, &e) in ended.iter().enumerate() {
+                    starts[(s + 1) * b + j] = e;
+                }
+            }
+        }
+        let obs = Tensor::from_vec(raw, (steps * b, 3), &Device::Cpu).unwrap();
+        let out = p.forward_sequence(&obs, &CoreState::zeros(b, 4), &starts).unwrap();
+        let close = |a: &[f32], b: &[f64]| a.iter().zip(b).all(|(&x, &y)| (x as f64 - y).abs() < 1e-6);
+        assert!(close(&heads, &values(&out.head)), "heads differ");
+        assert!(close(&vals, &values(&out.value)), "values differ");
+        // Without the resets the later steps differ: the state is what carries the history.
+        let out = p.forward_sequence(&obs, &CoreState::zeros(b, 4), &vec![false; steps * b]).unwrap();
+        assert!(!close(&heads, &values(&out.head)));
+        // A recurrent policy refuses the feed-forward entry points.
+        assert!(p.forward(&obs).is_err() && p.value(&obs).is_err());
+    }
+}
+
+#[test]
+fn recurrent_policy_files_round_trip_and_refuse_another_core() {
+    let p = ActorCritic::new(recurrent_spec(Space::Discrete { n: 2 }), 4).unwrap();
+    let bytes = p.to_bytes().unwrap();
+    let back = ActorCritic::from_bytes(&bytes, "mem").unwrap();
+    assert_eq!(back.spec(), p.spec());
+    assert_eq!(back.to_bytes().unwrap(), bytes);
+    let mut wider = ActorCritic::new(
+        PolicySpec {
+            recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: 8 }),
+            ..p.spec().clone()
+        },
+        4,
+    )
+    .unwrap();
+    let e = wider.load_weights(&bytes, "mem").unwrap_err().to_string();
+    assert!(e.contains("architecture"), "{e}");
+    let mut ff = ActorCritic::new(PolicySpec { recurrent: None, ..p.spec().clone() }, 4).unwrap();
+    assert!(ff.load_weights(&bytes, "mem").is_err());
+    // A feed-forward policy's file does not mention the core at all (old files read as before).
+    let header = String::from_utf8_lossy(&ff.to_bytes().unwrap()[..400]).to_string();
+    assert!(!header.contains("recurrent"), "{header}");
 }

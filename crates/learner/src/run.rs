@@ -125,6 +125,7 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
         obs_dim: architecture.obs_dim(),
         action_space: architecture.action_space(),
         observation_bounds: RolloutShape::observation_bounds(&cfg.env_info().observation_space),
+        core_hidden: architecture.core_hidden().unwrap_or(0),
     };
     let listener = tokio::net::TcpListener::bind(opts.listen)
         .await

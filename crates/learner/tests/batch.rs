@@ -27,6 +27,7 @@ fn rollout(actor: u64, t: usize, b: usize, truncate_at: &[(usize, usize)]) -> Ro
         truncated_final_obs: Vec::new(),
         episodes: Vec::new(),
         actor_state: Vec::new(),
+        initial_core_state: vec![],
     };
     for &(s, j) in truncate_at {
         r.truncated[s * b + j] = true;

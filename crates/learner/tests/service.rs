@@ -59,6 +59,7 @@ async fn serve() -> Served {
         observation_bounds: RolloutShape::observation_bounds(
             &herd_core::env::EnvInfo::builtin("CartPole-v1").unwrap().observation_space,
         ),
+        core_hidden: 0,
     };
     let service = LearnerService {
         shared: shared.clone(),

@@ -6,7 +6,9 @@
 use herd_core::Space;
 use herd_core::env::{BridgeOptions, EnvDescription, EnvInfo, Vectorization};
 use herd_core::noise::ActionNoise;
-use herd_core::policy::{Activation, PolicyArchitecture, PolicySpec, QNetSpec, SquashedGaussianSpec};
+use herd_core::policy::{
+    Activation, PolicyArchitecture, PolicySpec, QNetSpec, RecurrentKind, RecurrentSpec, SquashedGaussianSpec,
+};
 use herd_core::rollout::{Rollout, RolloutActions};
 
 use crate::pb;
@@ -138,6 +140,12 @@ impl From<&PolicySpec> for pb::PolicyArchitecture {
             init_log_std: s.init_log_std,
             kind: pb::PolicyKind::ActorCritic as i32,
             dueling: false,
+            recurrent: s.recurrent.map(|r| pb::RecurrentCore {
+                kind: match r.kind {
+                    RecurrentKind::Lstm => pb::RecurrentKind::Lstm as i32,
+                },
+                hidden: r.hidden as u32,
+            }),
         }
     }
 }
@@ -154,6 +162,23 @@ impl TryFrom<&pb::PolicyArchitecture> for PolicySpec {
                 return Err(WireError::field("policy.activation", format!("unknown value {}", a.activation)));
             }
         };
+        let recurrent = match &a.recurrent {
+            None => None,
+            Some(r) => match pb::RecurrentKind::try_from(r.kind) {
+                Ok(pb::RecurrentKind::Lstm) if r.hidden > 0 => {
+                    Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: r.hidden as usize })
+                }
+                Ok(pb::RecurrentKind::Lstm) => {
+                    return Err(WireError::field("policy.recurrent.hidden", "must be at least 1"));
+                }
+                _ => {
+                    return Err(WireError::field(
+                        "policy.recurrent.kind",
+                        format!("unknown value {}", r.kind),
+                    ));
+                }
+            },
+        };
         Ok(PolicySpec {
             obs_dim: a.obs_dim as usize,
             action_space: action_space.try_into()?,
@@ -161,6 +186,7 @@ impl TryFrom<&pb::PolicyArchitecture> for PolicySpec {
             activation,
             shared_torso: a.shared_torso,
             init_log_std: a.init_log_std,
+            recurrent,
         })
     }
 }
@@ -193,6 +219,7 @@ impl From<&PolicyArchitecture> for pb::PolicyArchitecture {
                 init_log_std: 0.0,
                 kind: pb::PolicyKind::QNetwork as i32,
                 dueling: s.dueling,
+                recurrent: None,
             },
             PolicyArchitecture::SquashedGaussian(s) => pb::PolicyArchitecture {
                 obs_dim: s.obs_dim as u32,
@@ -203,6 +230,7 @@ impl From<&PolicyArchitecture> for pb::PolicyArchitecture {
                 init_log_std: 0.0,
                 kind: pb::PolicyKind::SquashedGaussian as i32,
                 dueling: false,
+                recurrent: None,
             },
         }
     }
@@ -310,6 +338,10 @@ pub fn rollout_to_wire(r: &Rollout, run_id: &str, obs_dim: usize) -> pb::Rollout
         actor_state: r.actor_state.clone(),
         // The session is the sender's, not the rollout's: the actor sets it.
         session: String::new(),
+        initial_core_state: (!r.initial_core_state.is_empty()).then(|| {
+            let h = r.initial_core_state.len() / (2 * b).max(1);
+            pb::Tensor::from_f32(&[2, b, h], &r.initial_core_state)
+        }),
     }
 }
 
@@ -376,7 +408,17 @@ mod tests {
                 activation: Activation::Relu,
             }),
         ];
-        for a in archs {
+        let lstm = PolicyArchitecture::ActorCritic(PolicySpec {
+            hidden: vec![],
+            recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: 128 }),
+            ..PolicySpec::new(2, Space::Discrete { n: 2 })
+        });
+        let mut zero = pb::PolicyArchitecture::from(&lstm);
+        zero.recurrent.as_mut().unwrap().hidden = 0;
+        assert!(PolicyArchitecture::try_from(&zero).unwrap_err().to_string().contains("recurrent.hidden"));
+        zero.recurrent.as_mut().unwrap().kind = 0;
+        assert!(PolicyArchitecture::try_from(&zero).unwrap_err().to_string().contains("recurrent.kind"));
+        for a in archs.into_iter().chain([lstm]) {
             let wire = pb::PolicyArchitecture::from(&a);
             assert_eq!(PolicyArchitecture::try_from(&wire).unwrap(), a);
         }
@@ -406,6 +448,7 @@ mod tests {
             truncated_final_obs: vec![0.5; 4],
             episodes: vec![(2.0, 2)],
             actor_state: Vec::new(),
+            initial_core_state: Vec::new(),
         };
         let w = rollout_to_wire(&r, "run", 4);
         assert_eq!(w.observations.as_ref().unwrap().shape, vec![3, 1, 4]);
@@ -418,8 +461,28 @@ mod tests {
             obs_dim: 4,
             action_space: Space::Discrete { n: 2 },
             observation_bounds: None,
+            core_hidden: 0,
         };
         assert_eq!(shape.validate(w.clone()).unwrap(), r, "validate inverts rollout_to_wire");
+        // A recurrent run's rollouts carry the core state [2, B, H], and only those.
+        let recurrent = crate::RolloutShape { core_hidden: 3, ..shape.clone() };
+        let e = recurrent.validate(w.clone()).unwrap_err();
+        assert!(e.message.contains("initial_core_state: missing"), "{}", e.message);
+        let with_core = Rollout { initial_core_state: vec![0.5, -0.25, 0.0, 3.0, -7.0, 0.0], ..r.clone() };
+        let wc = rollout_to_wire(&with_core, "run", 4);
+        assert_eq!(wc.initial_core_state.as_ref().unwrap().shape, vec![2, 1, 3]);
+        assert_eq!(recurrent.validate(wc.clone()).unwrap(), with_core);
+        let e = shape.validate(wc.clone()).unwrap_err();
+        assert!(e.message.contains("feed-forward"), "{}", e.message);
+        let e = crate::RolloutShape { core_hidden: 2, ..shape.clone() }.validate(wc.clone()).unwrap_err();
+        assert_eq!(e.reason, "malformed", "{}", e.message);
+        // h = σ(o)·tanh(c) lies in (−1, 1); c need only be finite.
+        let bad_h = Rollout { initial_core_state: vec![1.5, 0.0, 0.0, 0.0, 0.0, 0.0], ..r.clone() };
+        let e = recurrent.validate(rollout_to_wire(&bad_h, "run", 4)).unwrap_err();
+        assert!(e.message.contains("initial_core_state.h"), "{}", e.message);
+        let nan_c = Rollout { initial_core_state: vec![0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0], ..r.clone() };
+        let e = recurrent.validate(rollout_to_wire(&nan_c, "run", 4)).unwrap_err();
+        assert_eq!(e.reason, "non_finite");
         // Observations (the final ones too) must lie in the observation space's bounds.
         let bounded = |hi: f32| crate::RolloutShape {
             observation_bounds: crate::RolloutShape::observation_bounds(&Space::Box {

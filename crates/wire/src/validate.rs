@@ -46,6 +46,9 @@ pub struct RolloutShape {
     /// The observation space's bounds, per component of the flat observation, where any is
     /// finite (see [`RolloutShape::observation_bounds`]); observations outside are refused.
     pub observation_bounds: Option<(Vec<f32>, Vec<f32>)>,
+    /// Width H of the policy's recurrent core (0 for a feed-forward policy): every rollout
+    /// then carries its `[2, B, H]` initial core state.
+    pub core_hidden: usize,
 }
 
 /// Every component of `v` (rows of `low.len()`) within `[low, high]`.
@@ -194,6 +197,30 @@ impl RolloutShape {
         {
             within("truncated_final_observations", &final_obs, low, high)?;
         }
+        let mut core = Vec::new();
+        match (&r.initial_core_state, self.core_hidden) {
+            (None, 0) => {}
+            (Some(_), 0) => {
+                return Err(Rejection::new(
+                    Code::InvalidArgument,
+                    "malformed",
+                    "initial_core_state: sent for a feed-forward policy",
+                ));
+            }
+            (None, h) => {
+                return Err(Rejection::new(
+                    Code::InvalidArgument,
+                    "malformed",
+                    format!("initial_core_state: missing, this run's policy has a recurrent core of {h}"),
+                ));
+            }
+            (Some(c), h) => {
+                c.f32_into("initial_core_state", &[2, b, h], &mut core).map_err(malformed)?;
+                finite("initial_core_state", &core)?;
+                // h = σ(o)·tanh(c) lies in (−1, 1).
+                within("initial_core_state.h", &core[..b * h], &vec![-1.0; h], &vec![1.0; h])?;
+            }
+        }
         let mut episodes = Vec::with_capacity(r.episodes.len());
         for (i, e) in r.episodes.iter().enumerate() {
             if !e.episode_return.is_finite() || e.length == 0 {
@@ -221,6 +248,7 @@ impl RolloutShape {
             truncated_final_obs: final_obs,
             episodes,
             actor_state: r.actor_state,
+            initial_core_state: core,
         })
     }
 }

@@ -2,6 +2,7 @@
 //! ([`BUILTINS`]), and [`make`], herd's `gym.make` for them. [`super::EnvRegistry::builtin`]
 //! registers every one of them.
 
+use super::no_velocity::NoVelocity;
 use super::seeding::{EnvRng, Seeding};
 use super::{
     Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome, TimeLimit,
@@ -20,13 +21,16 @@ pub struct EnvSpec {
     pub solve_threshold: f64,
 }
 
-/// Every built-in id, with Gymnasium 1.4.0's time limits.
-pub const BUILTINS: [EnvSpec; 5] = [
+/// Every built-in id, with Gymnasium 1.4.0's time limits (rl-baselines3-zoo's for the
+/// velocity-masked ids, which are their unmasked twins').
+pub const BUILTINS: [EnvSpec; 7] = [
     EnvSpec { id: "CartPole-v1", max_episode_steps: 500, solve_threshold: 475.0 },
     EnvSpec { id: "Acrobot-v1", max_episode_steps: 500, solve_threshold: -100.0 },
     EnvSpec { id: "MountainCar-v0", max_episode_steps: 200, solve_threshold: -110.0 },
     EnvSpec { id: "MountainCarContinuous-v0", max_episode_steps: 999, solve_threshold: 90.0 },
     EnvSpec { id: "Pendulum-v1", max_episode_steps: 200, solve_threshold: -200.0 },
+    EnvSpec { id: "CartPoleNoVel-v1", max_episode_steps: 500, solve_threshold: 475.0 },
+    EnvSpec { id: "PendulumNoVel-v1", max_episode_steps: 200, solve_threshold: -200.0 },
 ];
 
 /// The built-in entry for `id`, or [`HerdError::UnknownEnv`] listing the built-in ids.
@@ -51,6 +55,10 @@ pub enum ClassicEnv {
     MountainCarContinuous(MountainCarContinuous),
     /// `Pendulum-v1`'s dynamics.
     Pendulum(Pendulum),
+    /// `CartPoleNoVel-v1`: CartPole observed without its velocities.
+    CartPoleNoVel(NoVelocity<CartPole>),
+    /// `PendulumNoVel-v1`: Pendulum observed without its angular velocity.
+    PendulumNoVel(NoVelocity<Pendulum>),
 }
 
 /// A built-in environment as [`make`] builds it: the physics inside Gymnasium's `TimeLimit`.
@@ -66,6 +74,8 @@ pub fn make(id: &str, seed: u64) -> Result<GymEnv> {
         "MountainCar-v0" => ClassicEnv::MountainCar(MountainCar::new(seed)),
         "MountainCarContinuous-v0" => ClassicEnv::MountainCarContinuous(MountainCarContinuous::new(seed)),
         "Pendulum-v1" => ClassicEnv::Pendulum(Pendulum::new(seed)),
+        "CartPoleNoVel-v1" => ClassicEnv::CartPoleNoVel(NoVelocity::cartpole(seed)),
+        "PendulumNoVel-v1" => ClassicEnv::PendulumNoVel(NoVelocity::pendulum(seed)),
         other => unreachable!("registry entry {other} has no constructor"),
     };
     Ok(TimeLimit::new(inner, spec.max_episode_steps))
@@ -79,6 +89,8 @@ macro_rules! delegate {
             ClassicEnv::MountainCar($e) => $body,
             ClassicEnv::MountainCarContinuous($e) => $body,
             ClassicEnv::Pendulum($e) => $body,
+            ClassicEnv::CartPoleNoVel($e) => $body,
+            ClassicEnv::PendulumNoVel($e) => $body,
         }
     };
 }
@@ -96,7 +108,16 @@ impl ClassicEnv {
     /// Draws the resets from a generator of kind `seeding` seeded with `seed` from now on (a
     /// later `reset(Some(s))` reseeds it, keeping the kind).
     pub fn set_seeding(&mut self, seeding: Seeding, seed: u64) {
-        delegate!(self, e => e.rng = EnvRng::new(seeding, seed))
+        let rng = EnvRng::new(seeding, seed);
+        match self {
+            ClassicEnv::CartPole(e) => e.rng = rng,
+            ClassicEnv::Acrobot(e) => e.rng = rng,
+            ClassicEnv::MountainCar(e) => e.rng = rng,
+            ClassicEnv::MountainCarContinuous(e) => e.rng = rng,
+            ClassicEnv::Pendulum(e) => e.rng = rng,
+            ClassicEnv::CartPoleNoVel(e) => e.inner.rng = rng,
+            ClassicEnv::PendulumNoVel(e) => e.inner.rng = rng,
+        }
     }
 }
 

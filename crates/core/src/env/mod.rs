@@ -3,7 +3,9 @@
 //! [`Env`] is the single-environment interface: `reset(seed)` and `step(action)` returning the
 //! observation, reward, `terminated` and `truncated`, as in Gymnasium 1.x. The physics envs
 //! ([`CartPole`], [`Acrobot`], [`MountainCar`], [`MountainCarContinuous`], [`Pendulum`]) behave
-//! like Gymnasium's `env.unwrapped`: they never truncate. [`TimeLimit`] adds Gymnasium's
+//! like Gymnasium's `env.unwrapped`: they never truncate. `CartPoleNoVel-v1` and
+//! `PendulumNoVel-v1` ([`no_velocity`]) are CartPole and Pendulum with the velocities removed
+//! from the observation, rl-zoo's partially observable variants. [`TimeLimit`] adds Gymnasium's
 //! `TimeLimit` wrapper, and [`make`] builds a registered id with its time limit, like `gym.make`.
 //!
 //! The `*_into` methods write observations into caller-owned slices and never allocate, so that
@@ -16,6 +18,7 @@ mod description;
 pub(crate) mod fork_join;
 mod mountain_car;
 mod mountain_car_continuous;
+pub mod no_velocity;
 mod pendulum;
 mod registry;
 pub mod seeding;

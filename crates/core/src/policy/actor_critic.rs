@@ -4,7 +4,11 @@
 //! Defaults follow CleanRL's `ppo.py` / `ppo_continuous_action.py`: separate 64-64 tanh
 //! networks for actor and critic, orthogonal init with gain √2 for hidden layers, 0.01 for the
 //! policy output and 1 for the value output, zero biases, log-std initialised to 0. A shared
-//! torso (IMPALA style, one trunk and two heads) is an option.
+//! torso (IMPALA style, one trunk and two heads) is an option, and so is an LSTM core between
+//! the torso and the heads ([`super::lstm`]; `spec.recurrent`), which makes the policy a
+//! function of the history: [`ActorCritic::act`] carries the per-environment state in
+//! [`ActBatch::core`], and the learner unrolls whole sequences with
+//! [`ActorCritic::forward_sequence`].
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -17,6 +21,7 @@ use super::distributions::{
     categorical_entropy, categorical_log_prob, gaussian_entropy, gaussian_log_prob, sample_categorical,
     sample_gaussian,
 };
+use super::lstm::{CoreState, LstmCell, RecurrentSpec};
 use super::mlp::{Activation, Mlp, MlpInit};
 use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
 use super::with_f32_slice;
@@ -44,6 +49,10 @@ pub struct PolicySpec {
     pub shared_torso: bool,
     /// Initial log standard deviation of a Gaussian policy (CleanRL: 0).
     pub init_log_std: f32,
+    /// An LSTM core between the torso (`hidden`, possibly empty) and the heads; `None` for a
+    /// feed-forward policy (and absent from the files of one, so they read as before).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recurrent: Option<RecurrentSpec>,
 }
 
 impl PolicySpec {
@@ -56,6 +65,7 @@ impl PolicySpec {
             activation: Activation::Tanh,
             shared_torso: false,
             init_log_std: 0.0,
+            recurrent: None,
         }
     }
 
@@ -80,8 +90,13 @@ impl PolicySpec {
         if self.hidden.contains(&0) {
             return bad("hidden", format!("{:?}", self.hidden), "widths of at least 1");
         }
-        if self.shared_torso && self.hidden.is_empty() {
+        if self.shared_torso && self.hidden.is_empty() && self.recurrent.is_none() {
             return bad("hidden", "[]".into(), "at least one layer with a shared torso");
+        }
+        if let Some(r) = &self.recurrent
+            && r.hidden == 0
+        {
+            return bad("recurrent.hidden", "0".into(), "at least 1");
         }
         Ok(())
     }
@@ -110,14 +125,56 @@ pub struct ActBatch {
     pub values: Vec<f32>,
     /// `[B × head_dim]` raw policy-head outputs (logits or means).
     pub head: Vec<f32>,
+    /// A recurrent policy's state for these B environments, carried from call to call
+    /// (created as zeros by the first call; zero a row with [`CoreState::reset_finished`]
+    /// after its episode ends). `None` for feed-forward policies.
+    pub core: Option<CoreState>,
     /// Normalised observations, when the policy normalises.
     scratch: Vec<f32>,
 }
 
+impl ActBatch {
+    /// Zeroes the recurrent state of every environment whose episode just ended (call after
+    /// each step with its flags; nothing to do for a feed-forward policy).
+    pub fn end_episodes(&mut self, terminated: &[bool], truncated: &[bool]) {
+        if let Some(core) = &mut self.core {
+            core.reset_finished(terminated, truncated);
+        }
+    }
+}
+
+/// What [`ActorCritic::forward_sequence`] gives for `S` steps of `B` sequences (rows
+/// time-major, `s·B + j`).
+#[derive(Debug, Clone)]
+pub struct SequenceOutput {
+    /// `[S·B, n]` logits or means.
+    pub head: Tensor,
+    /// `[S·B]` values.
+    pub value: Tensor,
+    /// `[S·B, H]` the core's `h` after each step.
+    pub h: Tensor,
+    /// `[S·B, H]` the core's `c` after each step.
+    pub c: Tensor,
+}
+
 #[derive(Debug, Clone)]
 enum Body {
-    Separate { actor: Mlp, critic: Mlp },
-    Shared { torso: Mlp, pi: Mlp, v: Mlp },
+    Separate {
+        actor: Mlp,
+        critic: Mlp,
+    },
+    Shared {
+        torso: Mlp,
+        pi: Mlp,
+        v: Mlp,
+    },
+    /// torso (optional) → LSTM → linear heads.
+    Recurrent {
+        torso: Option<Mlp>,
+        core: LstmCell,
+        pi: Mlp,
+        v: Mlp,
+    },
 }
 
 /// An actor-critic policy.
@@ -143,7 +200,45 @@ impl ActorCritic {
         let root2 = std::f64::consts::SQRT_2;
         let k = spec.head_dim();
         let act = spec.activation;
-        let body = if spec.shared_torso {
+        let body = if let Some(rec) = spec.recurrent {
+            let torso = if spec.hidden.is_empty() {
+                None
+            } else {
+                let mut sizes = vec![spec.obs_dim];
+                sizes.extend(&spec.hidden);
+                Some(Mlp::new(
+                    &mut params,
+                    MlpInit {
+                        prefix: "torso",
+                        sizes: &sizes,
+                        activation: act,
+                        hidden_gain: root2,
+                        out_gain: root2,
+                        activate_last: true,
+                    },
+                    &mut rng,
+                )?)
+            };
+            let input = spec.hidden.last().copied().unwrap_or(spec.obs_dim);
+            let core = LstmCell::new(&mut params, "core", input, rec.hidden, &mut rng)?;
+            let head = |params: &mut ParamStore, rng: &mut rand::rngs::StdRng, prefix, out, gain| {
+                Mlp::new(
+                    params,
+                    MlpInit {
+                        prefix,
+                        sizes: &[rec.hidden, out],
+                        activation: act,
+                        hidden_gain: root2,
+                        out_gain: gain,
+                        activate_last: false,
+                    },
+                    rng,
+                )
+            };
+            let pi = head(&mut params, &mut rng, "pi", k, 0.01)?;
+            let v = head(&mut params, &mut rng, "v", 1, 1.0)?;
+            Body::Recurrent { torso, core, pi, v }
+        } else if spec.shared_torso {
             let mut sizes = vec![spec.obs_dim];
             sizes.extend(&spec.hidden);
             let h = *sizes.last().unwrap_or(&spec.obs_dim);
@@ -241,7 +336,22 @@ impl ActorCritic {
         self.log_std.as_ref()
     }
 
-    /// Policy head and value for observations `[B, obs_dim]` (already normalised).
+    /// Width H of the recurrent core; `None` for a feed-forward policy.
+    pub fn core_hidden(&self) -> Option<usize> {
+        self.spec.recurrent.map(|r| r.hidden)
+    }
+
+    fn not_recurrent(&self, op: &'static str) -> HerdError {
+        HerdError::InvalidParameter {
+            op,
+            name: "policy",
+            value: "a recurrent policy".into(),
+            allowed: "a feed-forward policy (a recurrent one needs its core state: forward_sequence)",
+        }
+    }
+
+    /// Policy head and value for observations `[B, obs_dim]` (already normalised), of a
+    /// feed-forward policy.
     pub fn forward(&self, obs: &Tensor) -> Result<PolicyOutput> {
         let (head, value) = match &self.body {
             Body::Separate { actor, critic } => (actor.forward(obs)?, critic.forward(obs)?),
@@ -249,16 +359,92 @@ impl ActorCritic {
                 let h = torso.forward(obs)?;
                 (pi.forward(&h)?, v.forward(&h)?)
             }
+            Body::Recurrent { .. } => return Err(self.not_recurrent("ActorCritic::forward")),
         };
         Ok(PolicyOutput { head, value: value.squeeze(1)? })
     }
 
-    /// State values `[B]` only.
+    /// State values `[B]` only, of a feed-forward policy.
     pub fn value(&self, obs: &Tensor) -> Result<Tensor> {
         match &self.body {
             Body::Separate { critic, .. } => Ok(critic.forward(obs)?.squeeze(1)?),
             Body::Shared { .. } => Ok(self.forward(obs)?.value),
+            Body::Recurrent { .. } => Err(self.not_recurrent("ActorCritic::value")),
         }
+    }
+
+    fn recurrent_parts(&self, op: &'static str) -> Result<(Option<&Mlp>, &LstmCell, &Mlp, &Mlp)> {
+        match &self.body {
+            Body::Recurrent { torso, core, pi, v } => Ok((torso.as_ref(), core, pi, v)),
+            _ => Err(HerdError::InvalidParameter {
+                op,
+                name: "policy",
+                value: "a feed-forward policy".into(),
+                allowed: "a recurrent policy",
+            }),
+        }
+    }
+
+    /// A recurrent policy over `S` steps of `B` sequences: `obs` `[S·B, obs_dim]` time-major
+    /// (row `s·B + j`), from `initial` (`[B × H]` each), with the state zeroed before step `s`
+    /// of sequence `j` where `starts[s·B + j]`. Gradients flow through the whole unroll.
+    pub fn forward_sequence(
+        &self,
+        obs: &Tensor,
+        initial: &CoreState,
+        starts: &[bool],
+    ) -> Result<SequenceOutput> {
+        let (torso, core, pi, v) = self.recurrent_parts("ActorCritic::forward_sequence")?;
+        let (b, hd) = (initial.b, core.hidden());
+        if initial.hidden != hd {
+            return Err(HerdError::shape(
+                "ActorCritic::forward_sequence",
+                format!("initial state of width {}, the core has {hd}", initial.hidden),
+            ));
+        }
+        let x = match torso {
+            Some(t) => t.forward(obs)?,
+            None => obs.clone(),
+        };
+        let h0 = Tensor::from_slice(&initial.h, (b, hd), &Device::Cpu)?;
+        let c0 = Tensor::from_slice(&initial.c, (b, hd), &Device::Cpu)?;
+        let (h, c) = core.unroll(&x, &h0, &c0, starts)?;
+        let head = pi.forward(&h)?;
+        let value = v.forward(&h)?.squeeze(1)?;
+        Ok(SequenceOutput { head, value, h, c })
+    }
+
+    /// Values `[K]` of observations `obs` `[K, obs_dim]` each seen from the core state in the
+    /// same row of `h`, `c` `[K, H]` (one step of the core, then the value head): what a
+    /// truncated step's final observation is worth to a recurrent policy.
+    pub fn values_from_states(&self, obs: &Tensor, h: &Tensor, c: &Tensor) -> Result<Tensor> {
+        let (torso, core, _, v) = self.recurrent_parts("ActorCritic::values_from_states")?;
+        let x = match torso {
+            Some(t) => t.forward(obs)?,
+            None => obs.clone(),
+        };
+        let (h2, _) = core.step(&core.project_input(&x)?, h, c)?;
+        Ok(v.forward(&h2)?.squeeze(1)?)
+    }
+
+    /// One step of the policy for `input` `[B, obs_dim]`: feed-forward, or the core advanced
+    /// from `core` (created as zeros when missing or of another batch size).
+    fn step_forward(&self, input: &Tensor, core: &mut Option<CoreState>) -> Result<PolicyOutput> {
+        let Body::Recurrent { torso, core: cell, pi, v } = &self.body else {
+            return self.forward(input);
+        };
+        let b = input.dim(0)?;
+        let hd = cell.hidden();
+        let state = match core {
+            Some(s) if s.b == b && s.hidden == hd => s,
+            _ => core.insert(CoreState::zeros(b, hd)),
+        };
+        let x = match torso {
+            Some(t) => t.forward(input)?,
+            None => input.clone(),
+        };
+        let h = cell.step_state(&x, state)?;
+        Ok(PolicyOutput { head: pi.forward(&h)?, value: v.forward(&h)?.squeeze(1)? })
     }
 
     /// `log π(a|s)` `[B]` of `actions` (`[B]` indices or `[B, d]` floats) given a head output.
@@ -279,7 +465,8 @@ impl ActorCritic {
 
     /// Chooses actions for a row-major `[B × obs_dim]` batch of raw observations with one
     /// batched forward pass: samples (or takes the mode, with `deterministic`) and records
-    /// log-probabilities, values and head outputs in `out`.
+    /// log-probabilities, values and head outputs in `out`. A recurrent policy advances
+    /// `out.core` by one step.
     pub fn act<R: Rng + ?Sized>(
         &self,
         obs: &[f32],
@@ -304,7 +491,7 @@ impl ActorCritic {
             }
             None => Tensor::from_slice(obs, (b, d), &Device::Cpu)?,
         };
-        let PolicyOutput { head, value } = self.forward(&input)?;
+        let PolicyOutput { head, value } = self.step_forward(&input, &mut out.core)?;
         let k = self.spec.head_dim();
         out.head.clear();
         with_f32_slice(&head, |h| out.head.extend_from_slice(h))?;

@@ -28,6 +28,14 @@ impl PolicyArchitecture {
         }
     }
 
+    /// Width H of the policy's recurrent core, if it has one.
+    pub fn core_hidden(&self) -> Option<usize> {
+        match self {
+            Self::ActorCritic(s) => s.recurrent.map(|r| r.hidden),
+            Self::QNetwork(_) | Self::SquashedGaussian(_) => None,
+        }
+    }
+
     /// The action space the policy acts in.
     pub fn action_space(&self) -> Space {
         match self {

@@ -62,6 +62,14 @@ impl Behaviour {
         }
     }
 
+    /// Width H of the policy's recurrent core (`None` for feed-forward policies).
+    pub fn core_hidden(&self) -> Option<usize> {
+        match self {
+            Self::ActorCritic(p) => p.core_hidden(),
+            Self::QNetwork(_) | Self::SquashedGaussian(_) => None,
+        }
+    }
+
     /// Length of an observation.
     pub fn obs_dim(&self) -> usize {
         match self {

@@ -1,4 +1,5 @@
-//! Candle policies: the actor-critic MLP ([`ActorCritic`]) for IMPALA and PPO, the Q-network
+//! Candle policies: the actor-critic MLP ([`ActorCritic`], optionally with an LSTM core,
+//! [`lstm`]) for IMPALA and PPO, the Q-network
 //! ([`QNetwork`]) for the DQN family, SAC's squashed Gaussian ([`squashed_gaussian`]) and twin critic
 //! ([`twin_q`]), their distributions, initialisation and file format.
 
@@ -9,16 +10,18 @@ pub mod distributions;
 pub mod exploration;
 pub mod fast_tanh;
 pub mod init;
+pub mod lstm;
 pub mod mlp;
 pub mod params;
 pub mod qnet;
 pub mod squashed_gaussian;
 pub mod twin_q;
 
-pub use actor_critic::{ActBatch, ActorCritic, PolicyOutput, PolicySpec};
+pub use actor_critic::{ActBatch, ActorCritic, PolicyOutput, PolicySpec, SequenceOutput};
 pub use architecture::PolicyArchitecture;
 pub use behaviour::{Behaviour, random_actions};
 pub use exploration::Exploration;
+pub use lstm::{CoreState, LstmCell, RecurrentKind, RecurrentSpec};
 pub use mlp::{Activation, Mlp, MlpInit};
 pub use params::{FileHeader, ParamStore};
 pub use qnet::{QNetSpec, QNetwork};

@@ -31,6 +31,9 @@ pub struct Batch {
     pub final_obs: Vec<f32>,
     /// Actor of each of the B columns (for per-actor reward statistics).
     pub column_actor: Vec<u64>,
+    /// Recurrent policies: `[2 × B × H]`, every column's core `h` then every column's `c`
+    /// before step 0 (empty for feed-forward policies).
+    pub initial_core_state: Vec<f32>,
 }
 
 impl Batch {
@@ -81,6 +84,19 @@ impl Batch {
         }
         for r in rollouts {
             out.column_actor.extend(std::iter::repeat_n(r.actor_id, r.b));
+        }
+        if rollouts.iter().any(|r| !r.initial_core_state.is_empty()) {
+            let hb = first.initial_core_state.len() / 2;
+            if rollouts.iter().any(|r| r.initial_core_state.len() * first.b != 2 * hb * r.b) {
+                return Err(LearnerError::Batch("rollouts of different core state widths".into()));
+            }
+            out.initial_core_state.reserve(2 * b * (hb / first.b.max(1)));
+            for half in 0..2 {
+                for r in rollouts {
+                    let n = r.initial_core_state.len() / 2;
+                    out.initial_core_state.extend_from_slice(&r.initial_core_state[half * n..(half + 1) * n]);
+                }
+            }
         }
         Ok(out)
     }

@@ -15,6 +15,13 @@
 //! Truncation: a step that ended by the time limit is bootstrapped from the value of its final
 //! observation, folded into the reward with the trace cut there
 //! ([`herd_core::advantage::bootstrap_truncated`]), as SB3 does for GAE.
+//!
+//! Recurrent policies (an LSTM core): each rollout is unrolled from the core state its actor
+//! carried into step 0, over its T + 1 observations, with the state zeroed after every end
+//! flag, and the loss backpropagates through the whole unroll (truncated BPTT at T). The
+//! carried state came from the behaviour policy's weights, not the learner's: IMPALA's policy
+//! lag reaches the state too, and like IMPALA herd does not correct it (V-trace corrects the
+//! actions' lag; R2D2's burn-in would re-derive the state, at the cost of extra steps).
 
 use std::collections::BTreeMap;
 
@@ -26,11 +33,13 @@ use herd_core::loss::impala::{
 };
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::PolicyArchitecture;
-use herd_core::policy::{ActorCritic, PolicySpec};
+use herd_core::policy::{ActorCritic, CoreState, PolicySpec};
 use herd_core::rollout::Rollout;
 
 use super::batch::Batch;
-use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic, terminal_values};
+use super::on_policy::{
+    actions_tensor, load_actor_critic, recurrent_terminal_values, save_actor_critic, terminal_values,
+};
 use super::{Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{ImpalaConfig, OptimizerName, ScheduleName};
 use crate::error::Result;
@@ -86,14 +95,35 @@ impl ImpalaLearner {
         let trunc_only = batch.truncated_only();
         let done: Vec<bool> = batch.terminated.iter().zip(&batch.truncated).map(|(&a, &b)| a || b).collect();
         let Batch {
-            obs, discrete, continuous, behaviour_log_probs: behaviour, mut rewards, final_obs, ..
+            obs,
+            discrete,
+            continuous,
+            behaviour_log_probs: behaviour,
+            mut rewards,
+            final_obs,
+            initial_core_state: batch_core,
+            ..
         } = batch;
 
         let obs_t = Tensor::from_vec(obs, ((t + 1) * b, o), &dev)?;
-        let out = self.policy.forward(&obs_t)?;
-        let head = out.head.narrow(0, 0, n)?;
-        let values = out.value.narrow(0, 0, n)?;
-        let bootstrap: Vec<f32> = out.value.narrow(0, n, b)?.to_vec1()?;
+        let (all_head, all_value, core_states) = match self.policy.core_hidden() {
+            None => {
+                let out = self.policy.forward(&obs_t)?;
+                (out.head, out.value, None)
+            }
+            Some(hd) => {
+                let mut initial = CoreState::zeros(b, hd);
+                initial.read_flat(&batch_core)?;
+                // The state is zeroed before the observation that follows an end flag.
+                let mut starts = vec![false; (t + 1) * b];
+                starts[b..].copy_from_slice(&done);
+                let out = self.policy.forward_sequence(&obs_t, &initial, &starts)?;
+                (out.head, out.value, Some((out.h, out.c)))
+            }
+        };
+        let head = all_head.narrow(0, 0, n)?;
+        let values = all_value.narrow(0, 0, n)?;
+        let bootstrap: Vec<f32> = all_value.narrow(0, n, b)?.to_vec1()?;
         let actions_t = actions_tensor(discrete, continuous, n)?;
         let logp = self.policy.log_prob(&head, &actions_t)?;
         let logp_v: Vec<f32> = logp.to_vec1()?;
@@ -101,7 +131,10 @@ impl ImpalaLearner {
 
         let gamma = self.cfg.gamma as f32;
         if !final_obs.is_empty() {
-            let final_values = terminal_values(&self.policy, &final_obs, &trunc_only)?;
+            let final_values = match &core_states {
+                None => terminal_values(&self.policy, &final_obs, &trunc_only)?,
+                Some((h, c)) => recurrent_terminal_values(&self.policy, &final_obs, &trunc_only, h, c)?,
+            };
             let input = TruncationInput { truncated_only: &trunc_only, final_values: &final_values };
             bootstrap_truncated(&mut rewards, &input, &TruncationParams { gamma: self.cfg.gamma })?;
         }
@@ -200,5 +233,74 @@ impl Algorithm for ImpalaLearner {
         load_actor_critic(&mut self.policy, &mut self.optimizer, files, source)?;
         self.pending.clear();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use herd_core::VecEnv;
+    use herd_core::policy::{ActBatch, RecurrentKind, RecurrentSpec};
+    use herd_core::{HerdRng, Space};
+    use rand::SeedableRng;
+
+    /// Rollouts collected as the actor collects them (state carried across unrolls and zeroed
+    /// after each episode), with the learner's own weights.
+    fn collect(
+        policy: &ActorCritic,
+        venv: &mut VecEnv,
+        act: &mut ActBatch,
+        n: usize,
+        t: usize,
+    ) -> Vec<Rollout> {
+        let mut rng = HerdRng::seed_from_u64(5);
+        let (b, o) = (venv.num_envs(), venv.obs_dim());
+        (0..n)
+            .map(|i| {
+                let mut r =
+                    Rollout { sequence: i as u64, ..Rollout::with_capacity(t, b, o, venv.action_space()) };
+                act.core.as_ref().unwrap().write_flat(&mut r.initial_core_state);
+                for _ in 0..t {
+                    r.obs.extend_from_slice(venv.obs());
+                    policy.act(venv.obs(), &mut rng, false, act).unwrap();
+                    r.step(venv, act).unwrap();
+                    act.end_episodes(venv.terminated(), venv.truncated());
+                }
+                r.obs.extend_from_slice(venv.obs());
+                r
+            })
+            .collect()
+    }
+
+    /// With the weights that acted, the learner's unroll from the carried states gives back
+    /// exactly the behaviour log-probabilities: ρ = 1 everywhere, across episode ends inside
+    /// an unroll and across unrolls.
+    #[test]
+    fn the_recurrent_unroll_reproduces_the_behaviour_policy() {
+        let spec = PolicySpec {
+            hidden: vec![16],
+            recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: 8 }),
+            ..PolicySpec::new(2, Space::Discrete { n: 2 })
+        };
+        let mut learner = ImpalaLearner::new(spec.clone(), ImpalaConfig::default(), 3).unwrap();
+        let behaviour = ActorCritic::from_bytes(&learner.policy.to_bytes().unwrap(), "w").unwrap();
+        let mut venv = VecEnv::make("CartPoleNoVel-v1", 4, 1, 1).unwrap();
+        let mut act = ActBatch::default();
+        act.core = Some(CoreState::zeros(4, 8));
+        let rollouts = collect(&behaviour, &mut venv, &mut act, 6, 20);
+        let ends: usize = rollouts.iter().map(|r| r.terminated.iter().filter(|&&d| d).count()).sum();
+        assert!(ends >= 4, "{ends} episodes ended inside the unrolls");
+        for r in &rollouts {
+            let m = learner.learn(std::slice::from_ref(r), 0.0).unwrap();
+            // Only the first update's weights are the behaviour's; later ones drift.
+            assert!((m.mean_rho - 1.0).abs() < 1e-5 && m.approx_kl.abs() < 1e-5, "{m:?}");
+            learner.policy.params().copy_from(behaviour.params()).unwrap();
+        }
+        // A wrong initial state shows: the ratios move off 1.
+        let mut wrong = rollouts[3].clone();
+        wrong.initial_core_state.iter_mut().for_each(|x| *x = 0.5);
+        let m = learner.learn(&[wrong], 0.0).unwrap();
+        assert!(m.approx_kl.abs() > 1e-5, "{m:?}");
     }
 }

@@ -144,6 +144,7 @@ mod tests {
             truncated_final_obs: vec![9.0],
             episodes: vec![],
             actor_state: vec![],
+            initial_core_state: vec![],
         }
     }
 

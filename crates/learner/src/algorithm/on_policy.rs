@@ -22,6 +22,12 @@ pub fn policy_spec(cfg: &TrainConfig) -> Result<PolicySpec> {
         ActivationName::Relu => herd_core::policy::Activation::Relu,
     };
     spec.shared_torso = cfg.policy.shared_torso;
+    spec.recurrent = cfg.policy.recurrent.as_ref().map(|r| herd_core::policy::RecurrentSpec {
+        kind: match r.kind {
+            crate::config::RecurrentKindName::Lstm => herd_core::policy::RecurrentKind::Lstm,
+        },
+        hidden: r.hidden,
+    });
     Ok(spec)
 }
 
@@ -55,6 +61,36 @@ pub fn terminal_values(policy: &ActorCritic, final_obs: &[f32], truncated_only: 
             if tr {
                 *tv = *it.next().unwrap_or(&0.0);
             }
+        }
+    })?;
+    Ok(values)
+}
+
+/// [`terminal_values`] of a recurrent policy: the final observation of the truncated step
+/// at row `i` of the batch is seen from the core state after that step's own observation,
+/// row `i` of `h` and `c` (`[T·B (+ B), H]`, as [`ActorCritic::forward_sequence`] gives them).
+pub fn recurrent_terminal_values(
+    policy: &ActorCritic,
+    final_obs: &[f32],
+    truncated_only: &[bool],
+    h: &Tensor,
+    c: &Tensor,
+) -> Result<Vec<f32>> {
+    let mut values = vec![0.0f32; truncated_only.len()];
+    if final_obs.is_empty() {
+        return Ok(values);
+    }
+    let o = policy.spec().obs_dim;
+    let k = final_obs.len() / o;
+    let rows: Vec<u32> =
+        truncated_only.iter().enumerate().filter(|&(_, &tr)| tr).map(|(i, _)| i as u32).collect();
+    let rows_t = Tensor::from_vec(rows.clone(), rows.len(), &Device::Cpu)?;
+    let (hk, ck) = (h.detach().index_select(&rows_t, 0)?, c.detach().index_select(&rows_t, 0)?);
+    let obs = Tensor::from_slice(final_obs, (k, o), &Device::Cpu)?;
+    let v = policy.values_from_states(&obs, &hk, &ck)?;
+    with_f32_slice(&v, |v| {
+        for (&i, &x) in rows.iter().zip(v) {
+            values[i as usize] = x;
         }
     })?;
     Ok(values)

@@ -18,6 +18,12 @@
 //!   2020, "Sample Factory", §3.3) and RLlib's APPO. Time-limit truncation is bootstrapped as
 //!   in IMPALA ([`herd_core::advantage::bootstrap_truncated`]).
 //!
+//! Recurrent policies (an LSTM core): the first pass unrolls every column of the batch from the
+//! core state its actor carried into step 0 (zeroed after every end flag), and the epochs'
+//! minibatches are whole sequences — `minibatches` groups of the batch's B columns (at most B),
+//! each unrolled again over its T steps from its carried state with backpropagation through
+//! time — never shuffled steps, whose order the core needs.
+//!
 //! Observation normalisation uses running statistics that travel with the weights, so the
 //! actors normalise exactly as the learner does; they are updated after each iteration, so an
 //! iteration trains with the statistics its rollouts were collected with. Reward scaling
@@ -34,15 +40,17 @@ use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTrac
 use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::normalizer::{NORM_EPS, RunningMeanStd};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
-use herd_core::policy::ActorCritic;
 use herd_core::policy::PolicyArchitecture;
+use herd_core::policy::{ActorCritic, CoreState, PolicyOutput};
 use herd_core::rollout::Rollout;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use super::batch::Batch;
 use super::files::{file, from_json, json_bytes};
-use super::on_policy::{actions_tensor, load_actor_critic, save_actor_critic, terminal_values};
+use super::on_policy::{
+    actions_tensor, load_actor_critic, recurrent_terminal_values, save_actor_critic, terminal_values,
+};
 use super::{ActorHints, Algorithm, Intake, LearnMetrics, RolloutAge, Trained};
 use crate::config::{PpoConfig, PpoMode, ScheduleName, TrainConfig};
 use crate::error::Result;
@@ -178,12 +186,38 @@ impl PpoLearner {
 
         // Values, bootstrap values and current log-probabilities, without gradients.
         let obs_all = Tensor::from_slice(&obs, ((t + 1) * b, o), &dev)?;
-        let out = self.policy.forward(&obs_all)?;
+        let trunc_only = batch.truncated_only();
+        // A recurrent policy: every column's carried initial state, and where its state is
+        // zeroed (before the observation after each end flag).
+        let recurrent = match self.policy.core_hidden() {
+            None => None,
+            Some(hd) => {
+                let mut initial = CoreState::zeros(b, hd);
+                initial.read_flat(&batch.initial_core_state)?;
+                let mut starts = vec![false; (t + 1) * b];
+                for (st, (&te, &tr)) in
+                    starts[b..].iter_mut().zip(batch.terminated.iter().zip(&batch.truncated))
+                {
+                    *st = te || tr;
+                }
+                Some((initial, starts))
+            }
+        };
+        let (out, terminal_values) = match &recurrent {
+            None => {
+                let out = self.policy.forward(&obs_all)?;
+                let tv = terminal_values(&self.policy, &final_obs, &trunc_only)?;
+                (out, tv)
+            }
+            Some((initial, starts)) => {
+                let seq = self.policy.forward_sequence(&obs_all, initial, starts)?;
+                let tv = recurrent_terminal_values(&self.policy, &final_obs, &trunc_only, &seq.h, &seq.c)?;
+                (PolicyOutput { head: seq.head, value: seq.value }, tv)
+            }
+        };
         let values_v: Vec<f32> = out.value.narrow(0, 0, n)?.to_vec1()?;
         let bootstrap: Vec<f32> = out.value.narrow(0, n, b)?.to_vec1()?;
         let actions_t = actions_tensor(batch.discrete.clone(), batch.continuous.clone(), n)?;
-        let trunc_only = batch.truncated_only();
-        let terminal_values = terminal_values(&self.policy, &final_obs, &trunc_only)?;
 
         let (advantages, returns) = match self.cfg.mode {
             PpoMode::Sync => {
@@ -252,25 +286,54 @@ impl PpoLearner {
             normalize_advantages: self.cfg.normalize_advantages,
         };
         let lr = self.schedule.lr(self.cfg.lr, progress);
-        let mb = n.div_ceil(self.cfg.minibatches as usize).max(1);
-        let mut order: Vec<u32> = (0..n as u32).collect();
+        // Feed-forward: minibatches of shuffled steps. Recurrent: of shuffled whole columns.
+        let units = if recurrent.is_some() { b } else { n };
+        let mb = units.div_ceil(self.cfg.minibatches as usize).max(1);
+        let mut order: Vec<u32> = (0..units as u32).collect();
+        let mut rows: Vec<u32> = Vec::with_capacity(n);
         let mut updates = 0u64;
         let mut m = LearnMetrics { learning_rate: lr, env_steps: n as u64, ..Default::default() };
         'epochs: for _ in 0..self.cfg.epochs {
             // Fisher–Yates shuffle with the learner's own generator (checkpointed).
-            for i in (1..n).rev() {
+            for i in (1..units).rev() {
                 let j = self.state.rng.random_range(0..=i);
                 order.swap(i, j);
             }
             let mut kl_sum = 0.0;
             let mut kl_n = 0usize;
             for chunk in order.chunks(mb) {
+                let (chunk, out) = match &recurrent {
+                    None => (chunk, None),
+                    Some((initial, starts)) => {
+                        // The minibatch's columns over all T steps, time-major, unrolled from
+                        // their carried states.
+                        rows.clear();
+                        for s in 0..t {
+                            rows.extend(chunk.iter().map(|&j| (s * b) as u32 + j));
+                        }
+                        let cols: Vec<usize> = chunk.iter().map(|&j| j as usize).collect();
+                        let hd = initial.hidden;
+                        let mut sub = CoreState::zeros(cols.len(), hd);
+                        for (k, &j) in cols.iter().enumerate() {
+                            sub.h[k * hd..(k + 1) * hd].copy_from_slice(&initial.h[j * hd..(j + 1) * hd]);
+                            sub.c[k * hd..(k + 1) * hd].copy_from_slice(&initial.c[j * hd..(j + 1) * hd]);
+                        }
+                        let sub_starts: Vec<bool> = rows.iter().map(|&r| starts[r as usize]).collect();
+                        let idx = Tensor::from_slice(&rows, rows.len(), &dev)?;
+                        let seq =
+                            self.policy.forward_sequence(&obs_t.index_select(&idx, 0)?, &sub, &sub_starts)?;
+                        (&rows[..], Some(PolicyOutput { head: seq.head, value: seq.value }))
+                    }
+                };
                 // A minibatch of one sample cannot be normalised; skip such a remainder.
                 if chunk.len() < 2 && self.cfg.normalize_advantages {
                     continue;
                 }
                 let idx = Tensor::from_slice(chunk, chunk.len(), &dev)?;
-                let out = self.policy.forward(&obs_t.index_select(&idx, 0)?)?;
+                let out = match out {
+                    Some(out) => out,
+                    None => self.policy.forward(&obs_t.index_select(&idx, 0)?)?,
+                };
                 let new_logp = self.policy.log_prob(&out.head, &actions_t.index_select(&idx, 0)?)?;
                 let entropy = self.policy.entropy(&out.head)?;
                 let loss = ppo_loss(
@@ -392,6 +455,7 @@ mod tests {
             truncated_final_obs: vec![0.05; o],
             episodes: vec![],
             actor_state: vec![],
+            initial_core_state: vec![],
         }
     }
 

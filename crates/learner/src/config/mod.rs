@@ -25,8 +25,8 @@ use check::Check;
 pub use preset::{ConfigSource, DEFAULT_PRESET, ENV_SET, Preset, env_overrides, split_overrides};
 pub use sections::{
     ActivationName, ActorsConfig, DqnConfig, EnvConfig, EvalConfig, ImpalaConfig, LearnerConfig,
-    MAX_MLP_INPUTS, OptimizerName, PolicyConfig, PpoConfig, PpoMode, ReplayConfig, SacConfig, ScheduleName,
-    ServerConfig, SolveOn,
+    MAX_MLP_INPUTS, OptimizerName, PolicyConfig, PpoConfig, PpoMode, RecurrentConfig, RecurrentKindName,
+    ReplayConfig, SacConfig, ScheduleName, ServerConfig, SolveOn,
 };
 pub use show::{annotated_toml, json_schema};
 
@@ -257,6 +257,14 @@ impl TrainConfig {
                 format_args!("absent with algo = {algo:?}"),
             );
         }
+        // The learners that unroll sequences from their carried core state: IMPALA and PPO
+        // (sync and async). DQN and SAC sample single transitions from replay.
+        c.require(
+            self.policy.recurrent.is_none() || matches!(self.algo, Algo::Impala | Algo::Ppo),
+            "policy.recurrent",
+            "present",
+            format_args!("absent with algo = {algo:?} (recurrent policies train with impala or ppo)"),
+        );
         // Missing spaces are reported by [env]; there is no action space to check then.
         if let Some(space) = &self.env.action_space {
             let continuous = space.is_continuous();

@@ -57,24 +57,54 @@ pub struct PolicyConfig {
     pub activation: ActivationName,
     /// One torso with policy and value heads instead of two networks (faster, IMPALA-style).
     pub shared_torso: bool,
+    /// A recurrent core between the torso (`hidden`, which may then be empty) and the heads,
+    /// e.g. `{ kind = "lstm", hidden = 128 }`; absent: a feed-forward policy. impala and ppo.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recurrent: Option<RecurrentConfig>,
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        Self { hidden: vec![64, 64], activation: ActivationName::Tanh, shared_torso: false }
+        Self { hidden: vec![64, 64], activation: ActivationName::Tanh, shared_torso: false, recurrent: None }
     }
+}
+
+/// Kinds of recurrent core.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RecurrentKindName {
+    /// Long short-term memory in PyTorch's `LSTMCell` conventions.
+    Lstm,
+}
+
+/// `policy.recurrent`: the recurrent core.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RecurrentConfig {
+    /// The core's kind (`lstm`).
+    pub kind: RecurrentKindName,
+    /// Width of the core's state h and c (IMPALA: 256; sb3-contrib: 256; CleanRL: 128).
+    #[serde(default = "default_core_hidden")]
+    pub hidden: usize,
+}
+
+fn default_core_hidden() -> usize {
+    128
 }
 
 impl PolicyConfig {
     /// Checks every key against its range.
     pub(crate) fn check(&self, c: &mut Check) {
         c.require(
-            !self.hidden.is_empty() || !self.shared_torso,
+            !self.hidden.is_empty() || !self.shared_torso || self.recurrent.is_some(),
             "hidden",
             format_args!("{:?}", self.hidden),
             "non-empty with a shared torso",
         );
         c.layer_widths("hidden", &self.hidden);
+        if let Some(r) = &self.recurrent {
+            c.layer_widths("recurrent.hidden", &[r.hidden]);
+        }
     }
 }
 
