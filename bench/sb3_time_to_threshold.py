@@ -11,8 +11,12 @@ reported unsolved.
 
 One JSON object per run is appended to --out (default peer-results/sb3_threshold.jsonl).
 
+`ppo_lstm:ENV` runs sb3-contrib's RecurrentPPO with the zoo's hyperparams/ppo_lstm.yml on the
+zoo's velocity-masked envs (CartPoleNoVel-v1, PendulumNoVel-v1; registered by importing
+rl_zoo3.import_envs).
+
 Usage, from the repository root, with the venv of ../shared/peers plus SB3:
-    .peers-venv/bin/pip install stable-baselines3 rl_zoo3
+    .peers-venv/bin/pip install stable-baselines3 sb3-contrib rl_zoo3
     nice -n 19 .peers-venv/bin/python bench/sb3_time_to_threshold.py \
         --runs ppo:CartPole-v1 dqn:CartPole-v1 --seeds 1 2 3
 """
@@ -36,6 +40,10 @@ THRESHOLDS = {
     "MountainCar-v0": -110.0,
     "Pendulum-v1": -200.0,
     "MountainCarContinuous-v0": 90.0,
+    # rl-zoo's velocity-masked variants (rl_zoo3.import_envs, MaskVelocityWrapper): same
+    # dynamics and thresholds as their twins.
+    "CartPoleNoVel-v1": 475.0,
+    "PendulumNoVel-v1": -200.0,
 }
 WINDOW = 20  # episodes in herd's "mean of the last 20 training episodes"
 
@@ -76,6 +84,9 @@ def build(algo: str, env_id: str, seed: int):
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
+    import rl_zoo3.import_envs  # noqa: F401  (registers the NoVel ids)
+    from sb3_contrib import RecurrentPPO
+
     hp, source = zoo_hyperparams(algo, env_id)
     budget = int(float(hp.pop("n_timesteps")))
     policy = hp.pop("policy")
@@ -96,7 +107,7 @@ def build(algo: str, env_id: str, seed: int):
         # The zoo normalises observations and rewards (gamma from the algorithm's).
         kwargs.setdefault("gamma", hp.get("gamma", 0.99))
         env = VecNormalize(env, **kwargs)
-    cls = {"ppo": PPO, "dqn": DQN, "sac": SAC}[algo]
+    cls = {"ppo": PPO, "dqn": DQN, "sac": SAC, "ppo_lstm": RecurrentPPO}[algo]
     model = cls(policy, env, seed=seed, verbose=0, device="cpu", **hp)
     return model, budget, n_envs, source
 
@@ -185,7 +196,7 @@ def main() -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     meta = {
         "python": platform.python_version(),
-        **{p: metadata.version(p) for p in ("stable-baselines3", "rl_zoo3", "torch", "gymnasium")},
+        **{p: metadata.version(p) for p in ("stable-baselines3", "sb3-contrib", "rl_zoo3", "torch", "gymnasium")},
         "nproc": os.cpu_count(),
         "torch_threads": 1,
     }

@@ -151,10 +151,22 @@ fn sac_with_pink_noise_is_deterministic_and_resumes_exactly() {
 /// actor carries on from the state it had, and the run's files match an uninterrupted one.
 #[test]
 fn recurrent_impala_is_deterministic_and_resumes_exactly() {
-    check("impala-lstm", "cartpolenovel-impala-lstm", "total_env_steps = 30000", 12_000);
+    check(
+        "impala-lstm",
+        "cartpole-impala",
+        "env_id = \"CartPoleNoVel-v1\"\ntotal_env_steps = 30000\n[policy]\nhidden = [32]\nrecurrent = { kind = \"lstm\", hidden = 16 }\n[impala]\nnormalize_observations = true",
+        12_000,
+    );
 }
 
 #[test]
 fn recurrent_ppo_is_deterministic_and_resumes_exactly() {
-    check("ppo-lstm", "pendulumnovel-ppo-lstm", "total_env_steps = 12000", 5_000);
+    check("ppo-lstm", "pendulumnovel-ppo-lstm", "total_env_steps = 12000\n[ppo]\nepochs = 2", 5_000);
+}
+
+/// PPO's reward scaling keeps a running return per actor: the resumed actor continues as the
+/// same actor (deterministic mode has one, always actor 0), so the scaling carries on exactly.
+#[test]
+fn ppo_with_normalised_observations_and_rewards_resumes_exactly() {
+    check("ppo-pendulum", "pendulum-ppo", "total_env_steps = 12000\n[ppo]\nepochs = 2", 5_000);
 }

@@ -98,6 +98,10 @@ enum Command {
         /// learning: keep every run directory in DIR (for `herd plot DIR`).
         #[arg(long, value_name = "DIR")]
         keep_runs: Option<std::path::PathBuf>,
+        /// learning: the folder of config files to run instead of configs/ (e.g. bench/baselines,
+        /// the feed-forward baselines of the recurrent presets).
+        #[arg(long, value_name = "DIR", default_value = "configs")]
+        configs_dir: std::path::PathBuf,
     },
     /// The environments this build can step, and checks of one (`list`, `check`).
     #[command(subcommand)]
@@ -145,9 +149,8 @@ fn run(command: Command) -> Result<()> {
             sweep::sweep_main(a)?;
         }
         Command::Health(a) => std::process::exit(health_main(&a)),
-        Command::Bench { suite, json, repeat_seconds, repeats, seeds, presets, keep_runs } => {
-            let learning =
-                bench::learning::LearningOptions { seeds, presets, keep_runs, ..Default::default() };
+        Command::Bench { suite, json, repeat_seconds, repeats, seeds, presets, keep_runs, configs_dir } => {
+            let learning = bench::learning::LearningOptions { seeds, presets, keep_runs, configs_dir };
             let opts = BenchOptions { repeat_seconds, repeats, json, learning };
             let suites: &[&str] =
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };

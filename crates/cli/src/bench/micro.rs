@@ -354,6 +354,76 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             repeats: opts.repeats,
         });
     }
+    bench_recurrent(opts, emit)
+}
+
+/// The LSTM actor-critic (obs 4 → LSTM H → heads, the recurrent presets' shape): one acting
+/// step at batch 1, 16 and 256 (the core advanced once), and a train step over B = 256
+/// sequences of T = 32 (the unroll with its state resets, the IMPALA loss shape, backward
+/// through time, Adam).
+fn bench_recurrent(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
+    use herd_core::policy::{CoreState, RecurrentKind, RecurrentSpec};
+    for hd in [64usize, 128] {
+        let spec = PolicySpec {
+            hidden: vec![],
+            recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: hd }),
+            ..PolicySpec::new(4, Space::Discrete { n: 2 })
+        };
+        let p = ActorCritic::new(spec, 0)?;
+        let arch = format!("4-lstm{hd}-(2+1)");
+        for b in [1usize, 16, 256] {
+            let obs: Vec<f32> = (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
+            let mut out = ActBatch::default();
+            let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
+            emit(Measurement {
+                suite: "policy",
+                name: "act (forward + sample)".into(),
+                params: json!({"batch": b, "mlp": arch, "torso": "lstm", "matmul_threads": 1}),
+                value: sec * 1e6,
+                min: lo * 1e6,
+                max: hi * 1e6,
+                unit: "us/call",
+                repeats: opts.repeats,
+            });
+        }
+        let (t, b) = (32usize, 256usize);
+        let n = t * b;
+        let mut opt = Optimizer::new(OptimizerKind::adam(), p.params())?;
+        let obs = Tensor::from_vec(
+            (0..n * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect::<Vec<f32>>(),
+            (n, 4),
+            &Device::Cpu,
+        )?;
+        // About one episode end per 20 steps, as CartPole's early episodes have.
+        let starts: Vec<bool> = (0..n).map(|i| i >= b && (i * 7919) % 20 == 0).collect();
+        let initial = CoreState::zeros(b, hd);
+        let actions = Tensor::from_vec((0..n as u32).map(|i| i % 2).collect::<Vec<u32>>(), n, &Device::Cpu)?;
+        let adv =
+            Tensor::from_vec((0..n).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), n, &Device::Cpu)?;
+        let target = Tensor::from_vec((0..n).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), n, &Device::Cpu)?;
+        let (sec, lo, hi) = time_per_call(opts, || {
+            let out = p.forward_sequence(&obs, &initial, &starts)?;
+            let logp = p.log_prob(&out.head, &actions)?;
+            let pg = (logp * &adv)?.mean_all()?.neg()?;
+            let vf = (out.value - &target)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
+            let ent = p.entropy(&out.head)?.mean_all()?;
+            let loss = ((pg + vf)? - (ent * 0.01)?)?;
+            let grads = loss.backward()?;
+            opt.step(p.params(), &grads, 1e-4, Some(0.5))?;
+            Ok(())
+        })?;
+        emit(Measurement {
+            suite: "policy",
+            name: "train step (unroll+loss+backward+adam)".into(),
+            params: json!({"batch": b, "T": t, "mlp": arch, "torso": "lstm", "matmul_threads": 1}),
+            value: sec * 1e6,
+            min: lo * 1e6,
+            max: hi * 1e6,
+            unit: "us/call",
+            repeats: opts.repeats,
+        });
+    }
     Ok(())
 }
 

@@ -18,7 +18,7 @@ pub fn tanh(x: &Tensor) -> Result<Tensor> {
 
 /// Eigen's `ptanh_float` (Eigen/src/Core/arch/Default/GenericPacketMathFunctions.h).
 #[inline(always)]
-fn tanh_f32(x: f32) -> f32 {
+pub(crate) fn tanh_f32(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     const A1: f32 = 4.893_524_6e-3;
     const A3: f32 = 6.372_619_3e-4;
@@ -47,7 +47,7 @@ fn tanh_f32(x: f32) -> f32 {
 }
 
 /// The elements of a contiguous storage (inputs are made contiguous before the op runs).
-fn contiguous<'a, T>(s: &'a [T], layout: &Layout) -> candle_core::Result<&'a [T]> {
+pub(crate) fn contiguous<'a, T>(s: &'a [T], layout: &Layout) -> candle_core::Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
         None => candle_core::bail!("herd-fast-tanh: non-contiguous input {layout:?}"),

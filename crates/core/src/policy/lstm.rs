@@ -10,10 +10,15 @@
 //! IMPALA's agents put one between the torso and the heads (Espeholt et al. 2018, fig. 3).
 //! Weights start orthogonal with gain 1 and biases at 0, as CleanRL's `ppo_atari_lstm.py` does.
 //!
+//! The gates' nonlinearities and the state update run as one fused Candle op
+//! ([`LstmPointwise`], forward and backward each one loop over the batch) after the two
+//! matmuls: Candle's per-op overhead, not arithmetic, is what a step of a small LSTM costs.
+//! σ(x) is computed as ½ + ½·tanh(x/2) with herd's vectorised tanh (absolute error < 3e-7).
+//!
 //! [`CoreState`] is what an actor carries per environment: `h` and `c`, each `[B × H]`
 //! row-major, zeroed where an episode starts.
 
-use candle_core::{Device, Tensor};
+use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -160,14 +165,8 @@ impl LstmCell {
     /// the new `(h', c')`.
     pub fn step(&self, xp: &Tensor, h: &Tensor, c: &Tensor) -> Result<(Tensor, Tensor)> {
         let gates = (xp + h.matmul(&self.w_hh.t()?)?)?;
-        let hd = self.hidden;
-        let i = candle_nn::ops::sigmoid(&gates.narrow(1, 0, hd)?)?;
-        let f = candle_nn::ops::sigmoid(&gates.narrow(1, hd, hd)?)?;
-        let g = super::fast_tanh::tanh(&gates.narrow(1, 2 * hd, hd)?)?;
-        let o = candle_nn::ops::sigmoid(&gates.narrow(1, 3 * hd, hd)?)?;
-        let c2 = ((f * c)? + (i * g)?)?;
-        let h2 = (o * super::fast_tanh::tanh(&c2)?)?;
-        Ok((h2, c2))
+        let out = gates.contiguous()?.apply_op2(&c.contiguous()?, LstmPointwise)?;
+        Ok((out.get(0)?, out.get(1)?))
     }
 
     /// One step of `x` `[B × in]` from `state`, which it advances; returns `h'` `[B × H]`.
@@ -221,5 +220,99 @@ impl LstmCell {
             (h, c) = (h2, c2);
         }
         Ok((Tensor::cat(&hs, 0)?, Tensor::cat(&cs, 0)?))
+    }
+}
+
+/// σ(x) = ½ + ½·tanh(x/2).
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    0.5 + 0.5 * super::fast_tanh::tanh_f32(0.5 * x)
+}
+
+/// The pointwise part of an LSTM step, fused: from the gate pre-activations `[B × 4H]` (i, f,
+/// g, o) and `c` `[B × H]` to `[2 × B × H]`, `h'` then `c'`. Its backward pass recomputes the
+/// gates from the pre-activations.
+pub struct LstmPointwise;
+
+impl CustomOp2 for LstmPointwise {
+    fn name(&self) -> &'static str {
+        "herd-lstm-pointwise"
+    }
+
+    fn cpu_fwd(
+        &self,
+        gates: &CpuStorage,
+        lg: &Layout,
+        c: &CpuStorage,
+        lc: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, hd) = lc.shape().dims2()?;
+        if lg.shape().dims2()? != (b, 4 * hd) {
+            candle_core::bail!("herd-lstm-pointwise: gates {:?} for a state {:?}", lg.shape(), lc.shape());
+        }
+        let (CpuStorage::F32(g), CpuStorage::F32(c)) = (gates, c) else {
+            candle_core::bail!("herd-lstm-pointwise: only f32 is supported");
+        };
+        let (g, c) = (super::fast_tanh::contiguous(g, lg)?, super::fast_tanh::contiguous(c, lc)?);
+        let mut out = vec![0.0f32; 2 * b * hd];
+        let (h_out, c_out) = out.split_at_mut(b * hd);
+        for r in 0..b {
+            let gr = &g[r * 4 * hd..(r + 1) * 4 * hd];
+            let (ai, rest) = gr.split_at(hd);
+            let (af, rest) = rest.split_at(hd);
+            let (ag, ao) = rest.split_at(hd);
+            let row = r * hd..(r + 1) * hd;
+            let (hr, cr, c0) = (&mut h_out[row.clone()], &mut c_out[row.clone()], &c[row]);
+            // Iterators, not indices: no bounds checks, so the loops vectorise.
+            for ((((c2, &c0), &ai), &af), &ag) in cr.iter_mut().zip(c0).zip(ai).zip(af).zip(ag) {
+                *c2 = sigmoid(af) * c0 + sigmoid(ai) * super::fast_tanh::tanh_f32(ag);
+            }
+            for ((h2, &c2), &ao) in hr.iter_mut().zip(cr.iter()).zip(ao) {
+                *h2 = sigmoid(ao) * super::fast_tanh::tanh_f32(c2);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[2, b, hd])))
+    }
+
+    fn bwd(
+        &self,
+        gates: &Tensor,
+        c: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, hd) = c.dims2()?;
+        let (g, c0, res, grad) =
+            (gates.contiguous()?, c.contiguous()?, res.contiguous()?, grad_res.contiguous()?);
+        let view = |t: &Tensor| -> candle_core::Result<Vec<f32>> { t.flatten_all()?.to_vec1::<f32>() };
+        let (g, c0, res, grad) = (view(&g)?, view(&c0)?, view(&res)?, view(&grad)?);
+        let (c2, dh, dc_in) = (&res[b * hd..], &grad[..b * hd], &grad[b * hd..]);
+        let mut dg = vec![0.0f32; b * 4 * hd];
+        let mut dc = vec![0.0f32; b * hd];
+        for r in 0..b {
+            let (gr, dgr) = (&g[r * 4 * hd..(r + 1) * 4 * hd], &mut dg[r * 4 * hd..(r + 1) * 4 * hd]);
+            let (ai, rest) = gr.split_at(hd);
+            let (af, rest) = rest.split_at(hd);
+            let (ag, ao) = rest.split_at(hd);
+            let (dai, rest) = dgr.split_at_mut(hd);
+            let (daf, rest) = rest.split_at_mut(hd);
+            let (dag, dao) = rest.split_at_mut(hd);
+            let row = r * hd..(r + 1) * hd;
+            let (c0, c2, dh, dc_in, dc) =
+                (&c0[row.clone()], &c2[row.clone()], &dh[row.clone()], &dc_in[row.clone()], &mut dc[row]);
+            for k in 0..hd {
+                let (i, f) = (sigmoid(ai[k]), sigmoid(af[k]));
+                let (gg, o) = (super::fast_tanh::tanh_f32(ag[k]), sigmoid(ao[k]));
+                let tc = super::fast_tanh::tanh_f32(c2[k]);
+                let dc2 = dc_in[k] + dh[k] * o * (1.0 - tc * tc);
+                dai[k] = dc2 * gg * i * (1.0 - i);
+                daf[k] = dc2 * c0[k] * f * (1.0 - f);
+                dag[k] = dc2 * i * (1.0 - gg * gg);
+                dao[k] = dh[k] * tc * o * (1.0 - o);
+                dc[k] = dc2 * f;
+            }
+        }
+        let dev = c.device();
+        Ok((Some(Tensor::from_vec(dg, (b, 4 * hd), dev)?), Some(Tensor::from_vec(dc, (b, hd), dev)?)))
     }
 }

@@ -31,6 +31,7 @@ use herd_core::advantage::vtrace::{PgAdvantage, VTraceInput, VTraceOutput, VTrac
 use herd_core::loss::impala::{
     ImpalaLossInput, ImpalaLossOutput, ImpalaLossParams, impala_loss, standardize_pg_advantages,
 };
+use herd_core::normalizer::RunningMeanStd;
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::PolicyArchitecture;
 use herd_core::policy::{ActorCritic, CoreState, PolicySpec};
@@ -61,7 +62,10 @@ pub struct ImpalaLearner {
 impl ImpalaLearner {
     /// A new learner with a freshly initialised policy.
     pub fn new(spec: PolicySpec, cfg: ImpalaConfig, seed: u64) -> Result<Self> {
-        let policy = ActorCritic::new(spec, seed)?;
+        let mut policy = ActorCritic::new(spec, seed)?;
+        if cfg.normalize_observations {
+            policy.obs_norm = Some(RunningMeanStd::new(policy.spec().obs_dim, 10.0));
+        }
         let kind = match cfg.optimizer {
             OptimizerName::Adam => {
                 OptimizerKind::Adam { beta1: 0.9, beta2: 0.999, eps: cfg.adam_eps, weight_decay: 0.0 }
@@ -95,15 +99,22 @@ impl ImpalaLearner {
         let trunc_only = batch.truncated_only();
         let done: Vec<bool> = batch.terminated.iter().zip(&batch.truncated).map(|(&a, &b)| a || b).collect();
         let Batch {
-            obs,
+            mut obs,
             discrete,
             continuous,
             behaviour_log_probs: behaviour,
             mut rewards,
-            final_obs,
+            mut final_obs,
             initial_core_state: batch_core,
             ..
         } = batch;
+        // The statistics the actors normalised with; updated after this step from the raw
+        // observations (bootstrap row excluded, as PPO does).
+        let raw_obs = self.policy.obs_norm.as_ref().map(|_| obs[..n * o].to_vec());
+        if let Some(norm) = &self.policy.obs_norm {
+            norm.normalize_in_place(&mut obs);
+            norm.normalize_in_place(&mut final_obs);
+        }
 
         let obs_t = Tensor::from_vec(obs, ((t + 1) * b, o), &dev)?;
         let (all_head, all_value, core_states) = match self.policy.core_hidden() {
@@ -180,6 +191,9 @@ impl ImpalaLearner {
         let grads = loss.backward()?;
         let lr = self.schedule.lr(self.cfg.lr, progress);
         let stats = self.optimizer.step(self.policy.params(), &grads, lr, Some(self.cfg.max_grad_norm))?;
+        if let (Some(norm), Some(raw)) = (self.policy.obs_norm.as_mut(), raw_obs) {
+            norm.update(&raw)?;
+        }
 
         let mean_rho = log_rhos.iter().map(|&x| (x as f64).exp()).sum::<f64>() / n as f64;
         let approx_kl = -log_rhos.iter().map(|&x| x as f64).sum::<f64>() / n as f64;

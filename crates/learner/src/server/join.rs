@@ -127,10 +127,13 @@ pub fn join(
         }
         return Err(status);
     }
+    // Deterministic mode has one logical actor: whoever joins (again, or after the learner
+    // resumed) continues as actor 0 with its saved state, so what the algorithm keeps per
+    // actor (PPO's running returns for reward scaling, Ape-X's ε) carries on with it.
     let actor_id = {
         let mut counts = shared.server_counts();
-        let id = counts.next_actor_id;
-        counts.next_actor_id += 1;
+        let id = if template.synchronous { 0 } else { counts.next_actor_id };
+        counts.next_actor_id = counts.next_actor_id.max(id + 1);
         id
     };
     let session = sessions.issue(actor_id);

@@ -63,6 +63,10 @@ pub struct ImpalaConfig {
     /// Standardise the policy-gradient advantages over each batch (as CleanRL's PPO does; not
     /// in the IMPALA paper). It keeps the policy step's scale independent of the return scale.
     pub normalize_advantages: bool,
+    /// Normalise observations with running statistics (shipped to the actors with the
+    /// weights), as `ppo.normalize_observations` does; what small-valued observations such as
+    /// CartPoleNoVel's `[x, θ]` need to reach a recurrent core at a usable scale.
+    pub normalize_observations: bool,
 }
 
 impl Default for ImpalaConfig {
@@ -84,6 +88,7 @@ impl Default for ImpalaConfig {
             lambda: 1.0,
             batch_rollouts: 1,
             normalize_advantages: false,
+            normalize_observations: false,
         }
     }
 }
