@@ -2,7 +2,9 @@
 //! with its preset and a fixed seed: CartPole-v1 solved by ppo and by dqn within the preset's
 //! step budget, Pendulum-v1 with sac improved far past a random policy (about −1200) within
 //! 8 000 steps (a full 5-seed solve is `herd bench learning`, not a test), and
-//! MountainCarContinuous-v0 solved (90) by sac with pink exploration noise within 30 000 steps.
+//! MountainCarContinuous-v0 solved (90) by sac with pink exploration noise within 30 000 steps,
+//! and the recurrent (LSTM) PPO presets solving CartPoleNoVel-v1 and PendulumNoVel-v1, the
+//! velocity-masked tasks a memoryless policy cannot solve.
 //!
 //! The runs use deterministic mode (one actor in lockstep with the learner), so each outcome
 //! is the same on every run whatever the machine's load; with free-running actors the result
@@ -105,4 +107,33 @@ fn sync_ppo_actors_wait_for_the_update_instead_of_going_stale() {
     let stale = s["rejected"].get("stale").and_then(|v| v.as_u64()).unwrap_or(0);
     // Without the wait, 542 of 664 were stale (measured on CartPole, 60 k steps, 2 actors).
     assert!(stale * 10 <= accepted, "{stale} of {accepted} rollouts stale: {s}");
+}
+
+/// A recurrent preset in deterministic mode with its 8 environments on the one actor.
+fn train_recurrent(name: &str, preset: &str) -> serde_json::Value {
+    run_preset(
+        name,
+        preset,
+        "seed = 1\n[actors]\ncount = 1\nnum_envs = 8\n[learner]\ndeterministic = true\n",
+        true,
+    )
+}
+
+/// CartPole without its velocities: the LSTM preset solves it (a memoryless policy cannot:
+/// the same run with a 64-64 MLP ends far below 475, BENCHMARKS.md "Recurrent policies").
+#[test]
+fn recurrent_ppo_solves_cartpole_without_velocities() {
+    let s = train_recurrent("ppo-lstm-cartpole", "cartpolenovel-ppo-lstm");
+    assert_eq!((&s["algo"], &s["env_id"]), (&"ppo".into(), &"CartPoleNoVel-v1".into()));
+    assert_eq!(s["solved"], true, "not solved: {s}");
+    assert!(s["solved_at_env_steps"].as_u64().unwrap() <= 200_000, "{s}");
+}
+
+/// Pendulum without its angular velocity: the LSTM preset reaches −200.
+#[test]
+fn recurrent_ppo_solves_pendulum_without_velocity() {
+    let s = train_recurrent("ppo-lstm-pendulum", "pendulumnovel-ppo-lstm");
+    assert_eq!(s["env_id"], "PendulumNoVel-v1");
+    assert_eq!(s["solved"], true, "not solved: {s}");
+    assert!(s["solved_at_env_steps"].as_u64().unwrap() <= 300_000, "{s}");
 }
