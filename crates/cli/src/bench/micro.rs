@@ -332,16 +332,8 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             Tensor::from_vec((0..b).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), b, &Device::Cpu)?;
         let target = Tensor::from_vec((0..b).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), b, &Device::Cpu)?;
         let (sec, lo, hi) = time_per_call(opts, || {
-            // The IMPALA loss shape: policy gradient, baseline and entropy terms, then Adam.
             let out = p.forward(&obs)?;
-            let logp = p.log_prob(&out.head, &actions)?;
-            let pg = (logp * &adv)?.mean_all()?.neg()?;
-            let vf = (out.value - &target)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
-            let ent = p.entropy(&out.head)?.mean_all()?;
-            let loss = ((pg + vf)? - (ent * 0.01)?)?;
-            let grads = loss.backward()?;
-            opt.step(p.params(), &grads, 1e-4, Some(0.5))?;
-            Ok(())
+            impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
         })?;
         emit(Measurement {
             suite: "policy",
@@ -355,6 +347,27 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
         });
     }
     bench_recurrent(opts, emit)
+}
+
+/// One optimiser step on a loss of the IMPALA loss's shape (policy gradient, baseline and
+/// entropy terms) from a forward pass's outputs, then Adam.
+fn impala_shaped_step(
+    p: &ActorCritic,
+    opt: &mut Optimizer,
+    head: &Tensor,
+    value: Tensor,
+    actions: &Tensor,
+    adv: &Tensor,
+    target: &Tensor,
+) -> Result<()> {
+    let logp = p.log_prob(head, actions)?;
+    let pg = (logp * adv)?.mean_all()?.neg()?;
+    let vf = (value - target)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
+    let ent = p.entropy(head)?.mean_all()?;
+    let loss = ((pg + vf)? - (ent * 0.01)?)?;
+    let grads = loss.backward()?;
+    opt.step(p.params(), &grads, 1e-4, Some(0.5))?;
+    Ok(())
 }
 
 /// The LSTM actor-critic (obs 4 → LSTM H → heads, the recurrent presets' shape): one acting
@@ -404,14 +417,7 @@ fn bench_recurrent(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> R
         let target = Tensor::from_vec((0..n).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), n, &Device::Cpu)?;
         let (sec, lo, hi) = time_per_call(opts, || {
             let out = p.forward_sequence(&obs, &initial, &starts)?;
-            let logp = p.log_prob(&out.head, &actions)?;
-            let pg = (logp * &adv)?.mean_all()?.neg()?;
-            let vf = (out.value - &target)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
-            let ent = p.entropy(&out.head)?.mean_all()?;
-            let loss = ((pg + vf)? - (ent * 0.01)?)?;
-            let grads = loss.backward()?;
-            opt.step(p.params(), &grads, 1e-4, Some(0.5))?;
-            Ok(())
+            impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
         })?;
         emit(Measurement {
             suite: "policy",

@@ -200,84 +200,43 @@ impl ActorCritic {
         let root2 = std::f64::consts::SQRT_2;
         let k = spec.head_dim();
         let act = spec.activation;
-        let body = if let Some(rec) = spec.recurrent {
-            let torso = if spec.hidden.is_empty() {
-                None
-            } else {
-                let mut sizes = vec![spec.obs_dim];
-                sizes.extend(&spec.hidden);
-                Some(Mlp::new(
-                    &mut params,
-                    MlpInit {
-                        prefix: "torso",
-                        sizes: &sizes,
-                        activation: act,
-                        hidden_gain: root2,
-                        out_gain: root2,
-                        activate_last: true,
-                    },
-                    &mut rng,
-                )?)
-            };
-            let input = spec.hidden.last().copied().unwrap_or(spec.obs_dim);
-            let core = LstmCell::new(&mut params, "core", input, rec.hidden, &mut rng)?;
-            let head = |params: &mut ParamStore, rng: &mut rand::rngs::StdRng, prefix, out, gain| {
-                Mlp::new(
-                    params,
-                    MlpInit {
-                        prefix,
-                        sizes: &[rec.hidden, out],
-                        activation: act,
-                        hidden_gain: root2,
-                        out_gain: gain,
-                        activate_last: false,
-                    },
-                    rng,
-                )
-            };
-            let pi = head(&mut params, &mut rng, "pi", k, 0.01)?;
-            let v = head(&mut params, &mut rng, "v", 1, 1.0)?;
-            Body::Recurrent { torso, core, pi, v }
-        } else if spec.shared_torso {
+        // A torso whose last layer is activated too (it feeds heads or a core), and a linear
+        // head from `input` to `out` units.
+        let torso = |params: &mut ParamStore, rng: &mut rand::rngs::StdRng| {
             let mut sizes = vec![spec.obs_dim];
             sizes.extend(&spec.hidden);
-            let h = *sizes.last().unwrap_or(&spec.obs_dim);
-            let torso = Mlp::new(
-                &mut params,
-                MlpInit {
-                    prefix: "torso",
-                    sizes: &sizes,
-                    activation: act,
-                    hidden_gain: root2,
-                    out_gain: root2,
-                    activate_last: true,
-                },
-                &mut rng,
-            )?;
-            let pi = Mlp::new(
-                &mut params,
-                MlpInit {
-                    prefix: "pi",
-                    sizes: &[h, k],
-                    activation: act,
-                    hidden_gain: root2,
-                    out_gain: 0.01,
-                    activate_last: false,
-                },
-                &mut rng,
-            )?;
-            let v = Mlp::new(
-                &mut params,
-                MlpInit {
-                    prefix: "v",
-                    sizes: &[h, 1],
-                    activation: act,
-                    hidden_gain: root2,
-                    out_gain: 1.0,
-                    activate_last: false,
-                },
-                &mut rng,
-            )?;
+            let init = MlpInit {
+                prefix: "torso",
+                sizes: &sizes,
+                activation: act,
+                hidden_gain: root2,
+                out_gain: root2,
+                activate_last: true,
+            };
+            Mlp::new(params, init, rng)
+        };
+        let head = |params: &mut ParamStore, rng: &mut rand::rngs::StdRng, prefix, input, out, gain| {
+            let init = MlpInit {
+                prefix,
+                sizes: &[input, out],
+                activation: act,
+                hidden_gain: root2,
+                out_gain: gain,
+                activate_last: false,
+            };
+            Mlp::new(params, init, rng)
+        };
+        let features = spec.hidden.last().copied().unwrap_or(spec.obs_dim);
+        let body = if let Some(rec) = spec.recurrent {
+            let torso = if spec.hidden.is_empty() { None } else { Some(torso(&mut params, &mut rng)?) };
+            let core = LstmCell::new(&mut params, "core", features, rec.hidden, &mut rng)?;
+            let pi = head(&mut params, &mut rng, "pi", rec.hidden, k, 0.01)?;
+            let v = head(&mut params, &mut rng, "v", rec.hidden, 1, 1.0)?;
+            Body::Recurrent { torso, core, pi, v }
+        } else if spec.shared_torso {
+            let torso = torso(&mut params, &mut rng)?;
+            let pi = head(&mut params, &mut rng, "pi", features, k, 0.01)?;
+            let v = head(&mut params, &mut rng, "v", features, 1, 1.0)?;
             Body::Shared { torso, pi, v }
         } else {
             let sizes = |out| {

@@ -232,6 +232,7 @@ fn sigmoid(x: f32) -> f32 {
 /// The pointwise part of an LSTM step, fused: from the gate pre-activations `[B × 4H]` (i, f,
 /// g, o) and `c` `[B × H]` to `[2 × B × H]`, `h'` then `c'`. Its backward pass recomputes the
 /// gates from the pre-activations.
+#[derive(Debug)]
 pub struct LstmPointwise;
 
 impl CustomOp2 for LstmPointwise {
