@@ -470,6 +470,35 @@ mod tests {
         assert!(t.metrics.policy_loss.is_finite() && t.metrics.baseline_loss > 0.0);
     }
 
+    /// A recurrent policy: minibatches are whole columns (8 columns in 4 minibatches of 2
+    /// sequences of all 8 steps), sync and async, from the rollouts' carried core states.
+    #[test]
+    fn a_recurrent_iteration_trains_on_minibatches_of_whole_sequences() {
+        for mode in ["sync", "async"] {
+            let cfg = config(&format!(
+                "mode = \"{mode}\"\nepochs = 3\nminibatches = 4\n[policy]\nhidden = [8]\nrecurrent = {{ kind = \"lstm\", hidden = 6 }}\n"
+            ));
+            let mut p = PpoLearner::new(&cfg).unwrap();
+            let with_core = |actor, seed| {
+                let mut r = rollout(actor, seed);
+                r.initial_core_state = (0..2 * 4 * 6).map(|i| ((i % 7) as f32 - 3.0) * 0.1).collect();
+                r
+            };
+            let t = p.iterate(&[with_core(0, 1), with_core(1, 2)], 0.0).unwrap();
+            assert_eq!(t.updates, 12, "{mode}");
+            assert!(t.metrics.policy_loss.is_finite() && t.metrics.baseline_loss > 0.0, "{mode}");
+            // More minibatches than columns: one column each.
+            let cfg = config(&format!(
+                "mode = \"{mode}\"\nepochs = 1\nminibatches = 32\n[policy]\nhidden = []\nrecurrent = {{ kind = \"lstm\", hidden = 6 }}\n"
+            ));
+            let mut p = PpoLearner::new(&cfg).unwrap();
+            let t = p.iterate(&[with_core(0, 1), with_core(1, 2)], 0.0).unwrap();
+            assert_eq!(t.updates, 8, "{mode}");
+            // A rollout without its core state is an error, not a silent zero state.
+            assert!(p.iterate(&[rollout(0, 1), rollout(1, 2)], 0.0).is_err());
+        }
+    }
+
     #[test]
     fn target_kl_stops_after_the_first_epoch() {
         let mut p =
