@@ -26,10 +26,20 @@ pub struct Frame {
 /// The canvas of `env_id` (Gymnasium's `screen_width × screen_height`), or `None` for an
 /// environment herd cannot draw.
 pub fn canvas(env_id: &str) -> Option<(u32, u32)> {
-    match env_id {
+    match drawn_as(env_id) {
         "CartPole-v1" | "MountainCar-v0" | "MountainCarContinuous-v0" => Some((600, 400)),
         "Acrobot-v1" | "Pendulum-v1" => Some((500, 500)),
         _ => None,
+    }
+}
+
+/// The id whose picture `env_id` has: the velocity-masked variants look like their twins
+/// (their state is the twin's whole state; only the observation is masked).
+fn drawn_as(env_id: &str) -> &str {
+    match env_id {
+        "CartPoleNoVel-v1" => "CartPole-v1",
+        "PendulumNoVel-v1" => "Pendulum-v1",
+        other => other,
     }
 }
 
@@ -40,7 +50,7 @@ pub fn render(env_id: &str, state: &[f64]) -> Result<Frame> {
     {
         let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
         let c = Canvas { area: &root, h: f64::from(h) };
-        match env_id {
+        match drawn_as(env_id) {
             "CartPole-v1" => cartpole(&c, state)?,
             "Acrobot-v1" => acrobot(&c, state)?,
             "MountainCar-v0" => mountain_car(&c, state, -1.2, 0.6, 0.5)?,
@@ -235,12 +245,14 @@ mod tests {
 
     #[test]
     fn every_built_in_draws_its_colours_and_moves_with_its_state() {
-        let cases: [(&str, Vec<f64>, Vec<f64>, [u8; 3]); 5] = [
+        let cases: [(&str, Vec<f64>, Vec<f64>, [u8; 3]); 7] = [
             ("CartPole-v1", vec![0.0; 4], vec![0.5, 0.0, 0.1, 0.0], [202, 152, 101]),
             ("Acrobot-v1", vec![0.0; 4], vec![1.0, 0.5, 0.0, 0.0], [0, 204, 204]),
             ("MountainCar-v0", vec![-0.5, 0.0], vec![0.3, 0.0], [128, 128, 128]),
             ("MountainCarContinuous-v0", vec![-0.5, 0.0], vec![0.3, 0.0], [128, 128, 128]),
             ("Pendulum-v1", vec![0.0, 0.0], vec![2.0, 0.0], [204, 77, 77]),
+            ("CartPoleNoVel-v1", vec![0.0; 4], vec![0.5, 0.0, 0.1, 0.0], [202, 152, 101]),
+            ("PendulumNoVel-v1", vec![0.0, 0.0], vec![2.0, 0.0], [204, 77, 77]),
         ];
         for (id, a, b, colour) in cases {
             let (fa, fb) = (render(id, &a).unwrap(), render(id, &b).unwrap());
