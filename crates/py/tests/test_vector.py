@@ -11,10 +11,29 @@ from gymnasium.wrappers.vector import RecordEpisodeStatistics
 import herd
 
 IDS = ["CartPole-v1", "Acrobot-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1"]
+# rl-zoo's velocity-masked variants (not Gymnasium ids; their dynamics are their twins').
+NO_VEL = ["CartPoleNoVel-v1", "PendulumNoVel-v1"]
 
 
-def test_the_native_ids_are_the_five_classic_control_environments():
-    assert sorted(herd.env_ids()) == sorted(IDS)
+def test_the_native_ids_are_the_classic_control_environments_and_their_masked_variants():
+    assert sorted(herd.env_ids()) == sorted(IDS + NO_VEL)
+
+
+@pytest.mark.parametrize("env_id,twin,keep", [("CartPoleNoVel-v1", "CartPole-v1", [0, 2]),
+                                              ("PendulumNoVel-v1", "Pendulum-v1", [0, 1])])
+def test_the_masked_variants_observe_their_twins_positions(env_id, twin, keep):
+    masked, full = herd.make_vec(env_id, 2, seed=4), herd.make_vec(twin, 2, seed=4)
+    om, _ = masked.reset(seed=4)
+    of, _ = full.reset(seed=4)
+    np.testing.assert_array_equal(om, of[:, keep])
+    for _ in range(300):
+        a = full.action_space.sample()
+        om, rm, tm, um, _ = masked.step(a)
+        of, rf, tf, uf, _ = full.step(a)
+        np.testing.assert_array_equal(om, of[:, keep])
+        np.testing.assert_array_equal(rm, rf)
+        np.testing.assert_array_equal(tm, tf)
+        np.testing.assert_array_equal(um, uf)
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -154,7 +173,6 @@ def test_bad_actions_and_ids_are_clear_errors():
 def test_record_episode_statistics_sees_the_same_episodes():
     v = RecordEpisodeStatistics(herd.make_vec("CartPole-v1", 4, seed=1))
     v.reset(seed=1)
-    rng = np.random.default_rng(0)
     seen = []
     native = []
     for _ in range(300):

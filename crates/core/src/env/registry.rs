@@ -120,7 +120,7 @@ impl EnvRegistry {
         Self::default()
     }
 
-    /// herd's five built-in environments (statically dispatched [`VecEnv`]s of
+    /// herd's built-in environments (statically dispatched [`VecEnv`]s of
     /// [`super::GymEnv`]).
     pub fn builtin() -> Self {
         let mut r = Self::new();

@@ -1,8 +1,9 @@
 """herd from Python.
 
 - :func:`make_vec`: herd's native vector environments as a ``gymnasium.vector.VectorEnv``
-  (CartPole-v1, Acrobot-v1, MountainCar-v0, MountainCarContinuous-v0, Pendulum-v1), stepped in
-  Rust; :func:`make`: one of them as a ``gymnasium.Env``.
+  (CartPole-v1, Acrobot-v1, MountainCar-v0, MountainCarContinuous-v0, Pendulum-v1, and the
+  velocity-masked CartPoleNoVel-v1 and PendulumNoVel-v1), stepped in Rust; :func:`make`: one
+  of them as a ``gymnasium.Env``.
 - :func:`train`: ``herd train`` (learner and actor processes over loopback gRPC) from Python,
   returning the run's summary; :func:`presets` lists the presets it knows by name.
 - :func:`load_policy`: a trained policy as a NumPy callable; :func:`eval`: ``herd eval``.

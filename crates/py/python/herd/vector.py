@@ -2,7 +2,9 @@
 
 The environments are herd's own Rust ports of Gymnasium's classic-control set (CartPole-v1,
 Acrobot-v1, MountainCar-v0, MountainCarContinuous-v0, Pendulum-v1), checked step by step
-against Gymnasium in herd's Rust tests and again from Python in ``crates/py/tests``. Stepping
+against Gymnasium in herd's Rust tests and again from Python in ``crates/py/tests``, and
+rl-zoo's velocity-masked CartPoleNoVel-v1 and PendulumNoVel-v1 (their twins' dynamics, the
+velocities removed from the observation). Stepping
 runs in Rust with the GIL released: one call per vector step, whatever ``num_envs``.
 """
 
