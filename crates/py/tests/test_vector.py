@@ -173,6 +173,7 @@ def test_bad_actions_and_ids_are_clear_errors():
 def test_record_episode_statistics_sees_the_same_episodes():
     v = RecordEpisodeStatistics(herd.make_vec("CartPole-v1", 4, seed=1))
     v.reset(seed=1)
+    rng = np.random.default_rng(0)
     seen = []
     native = []
     for _ in range(300):
