@@ -480,6 +480,7 @@ mod tests {
         let bad_h = Rollout { initial_core_state: vec![1.5, 0.0, 0.0, 0.0, 0.0, 0.0], ..r.clone() };
         let e = recurrent.validate(rollout_to_wire(&bad_h, "run", 4)).unwrap_err();
         assert!(e.message.contains("initial_core_state.h"), "{}", e.message);
+        assert_eq!(e.reason, "core_state_out_of_bounds");
         let nan_c = Rollout { initial_core_state: vec![0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0], ..r.clone() };
         let e = recurrent.validate(rollout_to_wire(&nan_c, "run", 4)).unwrap_err();
         assert_eq!(e.reason, "non_finite");

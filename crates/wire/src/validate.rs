@@ -218,7 +218,13 @@ impl RolloutShape {
                 c.f32_into("initial_core_state", &[2, b, h], &mut core).map_err(malformed)?;
                 finite("initial_core_state", &core)?;
                 // h = σ(o)·tanh(c) lies in (−1, 1).
-                within("initial_core_state.h", &core[..b * h], &vec![-1.0; h], &vec![1.0; h])?;
+                if let Some(k) = core[..b * h].iter().position(|x| !(-1.0..=1.0).contains(x)) {
+                    return Err(Rejection::new(
+                        Code::InvalidArgument,
+                        "core_state_out_of_bounds",
+                        format!("initial_core_state.h: element {k} is {}, outside [-1, 1]", core[k]),
+                    ));
+                }
             }
         }
         let mut episodes = Vec::with_capacity(r.episodes.len());

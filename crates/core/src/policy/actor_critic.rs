@@ -191,6 +191,15 @@ pub struct ActorCritic {
     pub reward_norm: Option<RunningMeanStd>,
 }
 
+/// What a recurrent body's core reads: the torso's output, or the observations themselves
+/// when there is no torso.
+fn torso_features(torso: Option<&Mlp>, obs: &Tensor) -> Result<Tensor> {
+    match torso {
+        Some(t) => t.forward(obs),
+        None => Ok(obs.clone()),
+    }
+}
+
 impl ActorCritic {
     /// A freshly initialised policy; `seed` fixes the initial weights.
     pub fn new(spec: PolicySpec, seed: u64) -> Result<Self> {
@@ -361,10 +370,7 @@ impl ActorCritic {
                 format!("initial state of width {}, the core has {hd}", initial.hidden),
             ));
         }
-        let x = match torso {
-            Some(t) => t.forward(obs)?,
-            None => obs.clone(),
-        };
+        let x = torso_features(torso, obs)?;
         let h0 = Tensor::from_slice(&initial.h, (b, hd), &Device::Cpu)?;
         let c0 = Tensor::from_slice(&initial.c, (b, hd), &Device::Cpu)?;
         let (h, c) = core.unroll(&x, &h0, &c0, starts)?;
@@ -378,10 +384,7 @@ impl ActorCritic {
     /// truncated step's final observation is worth to a recurrent policy.
     pub fn values_from_states(&self, obs: &Tensor, h: &Tensor, c: &Tensor) -> Result<Tensor> {
         let (torso, core, _, v) = self.recurrent_parts("ActorCritic::values_from_states")?;
-        let x = match torso {
-            Some(t) => t.forward(obs)?,
-            None => obs.clone(),
-        };
+        let x = torso_features(torso, obs)?;
         let (h2, _) = core.step(&core.project_input(&x)?, h, c)?;
         Ok(v.forward(&h2)?.squeeze(1)?)
     }
@@ -398,10 +401,7 @@ impl ActorCritic {
             Some(s) if s.b == b && s.hidden == hd => s,
             _ => core.insert(CoreState::zeros(b, hd)),
         };
-        let x = match torso {
-            Some(t) => t.forward(input)?,
-            None => input.clone(),
-        };
+        let x = torso_features(torso.as_ref(), input)?;
         let h = cell.step_state(&x, state)?;
         Ok(PolicyOutput { head: pi.forward(&h)?, value: v.forward(&h)?.squeeze(1)? })
     }

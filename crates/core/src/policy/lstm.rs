@@ -75,6 +75,17 @@ impl CoreState {
         }
     }
 
+    /// The state of the environments `cols`, in that order.
+    pub fn select(&self, cols: impl ExactSizeIterator<Item = usize>) -> Self {
+        let hd = self.hidden;
+        let mut out = Self { b: cols.len(), hidden: hd, h: Vec::new(), c: Vec::new() };
+        for j in cols {
+            out.h.extend_from_slice(&self.h[j * hd..(j + 1) * hd]);
+            out.c.extend_from_slice(&self.c[j * hd..(j + 1) * hd]);
+        }
+        out
+    }
+
     /// The state as one `[2 × B × H]` block (`h` then `c`), its wire and rollout form.
     pub fn write_flat(&self, out: &mut Vec<f32>) {
         out.clear();

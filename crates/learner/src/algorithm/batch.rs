@@ -1,6 +1,7 @@
 //! Rollouts concatenated along the environment axis into one time-major batch: row (s, j) is
 //! step s of environment j of the whole batch, the layout V-trace and GAE take.
 
+use herd_core::policy::CoreState;
 use herd_core::rollout::{Rollout, RolloutActions};
 
 use crate::error::{LearnerError, Result};
@@ -86,11 +87,12 @@ impl Batch {
             out.column_actor.extend(std::iter::repeat_n(r.actor_id, r.b));
         }
         if rollouts.iter().any(|r| !r.initial_core_state.is_empty()) {
-            let hb = first.initial_core_state.len() / 2;
-            if rollouts.iter().any(|r| r.initial_core_state.len() * first.b != 2 * hb * r.b) {
+            // Width H of the core, the same in every rollout: [2 × b × H] each.
+            let width = first.initial_core_state.len() / (2 * first.b).max(1);
+            if rollouts.iter().any(|r| r.initial_core_state.len() != 2 * r.b * width) {
                 return Err(LearnerError::Batch("rollouts of different core state widths".into()));
             }
-            out.initial_core_state.reserve(2 * b * (hb / first.b.max(1)));
+            out.initial_core_state.reserve(2 * b * width);
             for half in 0..2 {
                 for r in rollouts {
                     let n = r.initial_core_state.len() / 2;
@@ -109,6 +111,19 @@ impl Batch {
     /// True for an empty batch.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// What a recurrent policy of width `hidden` unrolls this batch from: every column's
+    /// carried state before step 0, and the `[(T+1) × B]` start flags that zero a column's
+    /// state before the observation after each of its end flags.
+    pub fn core_inputs(&self, hidden: usize) -> Result<(CoreState, Vec<bool>)> {
+        let mut initial = CoreState::zeros(self.b, hidden);
+        initial.read_flat(&self.initial_core_state)?;
+        let mut starts = vec![false; (self.t + 1) * self.b];
+        for (st, (&te, &tr)) in starts[self.b..].iter_mut().zip(self.terminated.iter().zip(&self.truncated)) {
+            *st = te || tr;
+        }
+        Ok((initial, starts))
     }
 
     /// `[T × B]` flags: the step was truncated and not terminated (bootstrapped from its final

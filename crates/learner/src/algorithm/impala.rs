@@ -34,7 +34,7 @@ use herd_core::loss::impala::{
 use herd_core::normalizer::RunningMeanStd;
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::PolicyArchitecture;
-use herd_core::policy::{ActorCritic, CoreState, PolicySpec};
+use herd_core::policy::{ActorCritic, PolicySpec};
 use herd_core::rollout::Rollout;
 
 use super::batch::Batch;
@@ -98,6 +98,7 @@ impl ImpalaLearner {
         let dev = Device::Cpu;
         let trunc_only = batch.truncated_only();
         let done: Vec<bool> = batch.terminated.iter().zip(&batch.truncated).map(|(&a, &b)| a || b).collect();
+        let core_inputs = self.policy.core_hidden().map(|hd| batch.core_inputs(hd)).transpose()?;
         let Batch {
             mut obs,
             discrete,
@@ -105,7 +106,6 @@ impl ImpalaLearner {
             behaviour_log_probs: behaviour,
             mut rewards,
             mut final_obs,
-            initial_core_state: batch_core,
             ..
         } = batch;
         // The statistics the actors normalised with; updated after this step from the raw
@@ -117,17 +117,12 @@ impl ImpalaLearner {
         }
 
         let obs_t = Tensor::from_vec(obs, ((t + 1) * b, o), &dev)?;
-        let (all_head, all_value, core_states) = match self.policy.core_hidden() {
+        let (all_head, all_value, core_states) = match core_inputs {
             None => {
                 let out = self.policy.forward(&obs_t)?;
                 (out.head, out.value, None)
             }
-            Some(hd) => {
-                let mut initial = CoreState::zeros(b, hd);
-                initial.read_flat(&batch_core)?;
-                // The state is zeroed before the observation that follows an end flag.
-                let mut starts = vec![false; (t + 1) * b];
-                starts[b..].copy_from_slice(&done);
+            Some((initial, starts)) => {
                 let out = self.policy.forward_sequence(&obs_t, &initial, &starts)?;
                 (out.head, out.value, Some((out.h, out.c)))
             }
@@ -255,7 +250,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use herd_core::VecEnv;
-    use herd_core::policy::{ActBatch, RecurrentKind, RecurrentSpec};
+    use herd_core::policy::{ActBatch, CoreState, RecurrentKind, RecurrentSpec};
     use herd_core::{HerdRng, Space};
     use rand::SeedableRng;
 

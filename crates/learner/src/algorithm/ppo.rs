@@ -41,7 +41,7 @@ use herd_core::loss::ppo::{PpoLossInput, PpoLossParams, ppo_loss};
 use herd_core::normalizer::{NORM_EPS, RunningMeanStd};
 use herd_core::optim::{LrSchedule, Optimizer, OptimizerKind};
 use herd_core::policy::PolicyArchitecture;
-use herd_core::policy::{ActorCritic, CoreState, PolicyOutput};
+use herd_core::policy::{ActorCritic, PolicyOutput};
 use herd_core::rollout::Rollout;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -189,20 +189,7 @@ impl PpoLearner {
         let trunc_only = batch.truncated_only();
         // A recurrent policy: every column's carried initial state, and where its state is
         // zeroed (before the observation after each end flag).
-        let recurrent = match self.policy.core_hidden() {
-            None => None,
-            Some(hd) => {
-                let mut initial = CoreState::zeros(b, hd);
-                initial.read_flat(&batch.initial_core_state)?;
-                let mut starts = vec![false; (t + 1) * b];
-                for (st, (&te, &tr)) in
-                    starts[b..].iter_mut().zip(batch.terminated.iter().zip(&batch.truncated))
-                {
-                    *st = te || tr;
-                }
-                Some((initial, starts))
-            }
-        };
+        let recurrent = self.policy.core_hidden().map(|hd| batch.core_inputs(hd)).transpose()?;
         let (out, terminal_values) = match &recurrent {
             None => {
                 let out = self.policy.forward(&obs_all)?;
@@ -311,13 +298,7 @@ impl PpoLearner {
                         for s in 0..t {
                             rows.extend(chunk.iter().map(|&j| (s * b) as u32 + j));
                         }
-                        let cols: Vec<usize> = chunk.iter().map(|&j| j as usize).collect();
-                        let hd = initial.hidden;
-                        let mut sub = CoreState::zeros(cols.len(), hd);
-                        for (k, &j) in cols.iter().enumerate() {
-                            sub.h[k * hd..(k + 1) * hd].copy_from_slice(&initial.h[j * hd..(j + 1) * hd]);
-                            sub.c[k * hd..(k + 1) * hd].copy_from_slice(&initial.c[j * hd..(j + 1) * hd]);
-                        }
+                        let sub = initial.select(chunk.iter().map(|&j| j as usize));
                         let sub_starts: Vec<bool> = rows.iter().map(|&r| starts[r as usize]).collect();
                         let idx = Tensor::from_slice(&rows, rows.len(), &dev)?;
                         let seq =
