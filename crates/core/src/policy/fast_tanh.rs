@@ -46,6 +46,80 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     p / q
 }
 
+/// `tanh_f32` of every element in place, in the widest vectors this CPU has (AVX-512 or
+/// AVX2, detected at run time; the release build's baseline is SSE2). The loop is the same
+/// IEEE multiplications, additions, one division and the clamp at every width — Rust never
+/// contracts them into fused multiply-adds — so every width gives bit-identical results.
+pub(crate) fn tanh_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked just above.
+            return unsafe { wide::tanh_avx512(xs) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { wide::tanh_avx2(xs) };
+        }
+    }
+    tanh_loop(xs)
+}
+
+/// `g ⊙ (1 − y²)` into `out`, the gradient through `y = tanh(x)`, as wide as
+/// [`tanh_in_place`] (bit-identical at every width too: a subtraction and two products).
+pub(crate) fn tanh_grad_into(y: &[f32], g: &[f32], out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(y.len().min(g.len()), 0.0);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked just above.
+            return unsafe { wide::tanh_grad_avx512(y, g, out) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { wide::tanh_grad_avx2(y, g, out) };
+        }
+    }
+    tanh_grad_loop(y, g, out)
+}
+
+#[inline(always)]
+fn tanh_loop(xs: &mut [f32]) {
+    xs.iter_mut().for_each(|v| *v = tanh_f32(*v));
+}
+
+#[inline(always)]
+fn tanh_grad_loop(y: &[f32], g: &[f32], out: &mut [f32]) {
+    for ((o, &y), &g) in out.iter_mut().zip(y).zip(g) {
+        *o = g * (1.0 - y * y);
+    }
+}
+
+/// The loops above compiled for wider vector units; LLVM vectorises each at its width.
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn tanh_avx512(xs: &mut [f32]) {
+        super::tanh_loop(xs)
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn tanh_avx2(xs: &mut [f32]) {
+        super::tanh_loop(xs)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn tanh_grad_avx512(y: &[f32], g: &[f32], out: &mut [f32]) {
+        super::tanh_grad_loop(y, g, out)
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn tanh_grad_avx2(y: &[f32], g: &[f32], out: &mut [f32]) {
+        super::tanh_grad_loop(y, g, out)
+    }
+}
+
 /// The elements of a contiguous storage (inputs are made contiguous before the op runs).
 pub(crate) fn contiguous<'a, T>(s: &'a [T], layout: &Layout) -> candle_core::Result<&'a [T]> {
     match layout.contiguous_offsets() {
@@ -65,8 +139,9 @@ impl CustomOp1 for FastTanh {
         let shape = layout.shape().clone();
         match storage {
             CpuStorage::F32(s) => {
-                let x = contiguous(s, layout)?;
-                Ok((CpuStorage::F32(x.iter().map(|&v| tanh_f32(v)).collect()), shape))
+                let mut y = contiguous(s, layout)?.to_vec();
+                tanh_in_place(&mut y);
+                Ok((CpuStorage::F32(y), shape))
             }
             CpuStorage::F64(s) => {
                 let x = contiguous(s, layout)?;
@@ -100,7 +175,9 @@ impl CustomOp2 for TanhGrad {
         match (y, g) {
             (CpuStorage::F32(y), CpuStorage::F32(g)) => {
                 let (y, g) = (contiguous(y, ly)?, contiguous(g, lg)?);
-                Ok((CpuStorage::F32(y.iter().zip(g).map(|(&y, &g)| g * (1.0 - y * y)).collect()), shape))
+                let mut out = Vec::new();
+                tanh_grad_into(y, g, &mut out);
+                Ok((CpuStorage::F32(out), shape))
             }
             (CpuStorage::F64(y), CpuStorage::F64(g)) => {
                 let (y, g) = (contiguous(y, ly)?, contiguous(g, lg)?);
@@ -130,6 +207,27 @@ mod tests {
             worst = worst.max((tanh_f32(x) as f64 - (x as f64).tanh()).abs());
         }
         assert!(worst < TANH_ABS_TOL, "worst absolute error {worst}");
+    }
+
+    /// The wide loops this CPU dispatches to give exactly the scalar function's bits (the
+    /// deterministic mode's byte-identical checkpoints rest on it), on a length that leaves a
+    /// tail after every vector width, for values across the clamp and non-finite ones.
+    #[test]
+    fn wide_loops_are_bit_identical_to_the_scalar_function() {
+        let mut xs: Vec<f32> = (0..100_003).map(|i| (i as f32 - 50_000.0) * 2.1e-4).collect();
+        xs.extend([f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY, 1e-30, -0.0]);
+        let mut wide = xs.clone();
+        tanh_in_place(&mut wide);
+        for (x, w) in xs.iter().zip(&wide) {
+            assert_eq!(w.to_bits(), tanh_f32(*x).to_bits(), "tanh({x})");
+        }
+        let g: Vec<f32> = (0..xs.len()).map(|i| 1.5 - (i % 7) as f32 * 0.43).collect();
+        let mut grad = Vec::new();
+        tanh_grad_into(&wide, &g, &mut grad);
+        assert_eq!(grad.len(), xs.len());
+        for ((y, g), d) in wide.iter().zip(&g).zip(&grad) {
+            assert_eq!(d.to_bits(), (g * (1.0 - y * y)).to_bits(), "grad at y = {y}");
+        }
     }
 
     #[test]

@@ -5,6 +5,7 @@ use candle_nn::Linear;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::fused_linear;
 use super::init::orthogonal;
 use super::params::ParamStore;
 use crate::Result;
@@ -21,7 +22,7 @@ pub enum Activation {
 }
 
 impl Activation {
-    fn apply(self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Activation::Tanh => super::fast_tanh::tanh(x)?,
             Activation::Relu => x.relu()?,
@@ -79,10 +80,18 @@ impl Mlp {
         let mut h = x.clone();
         let n = self.layers.len();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h)?;
-            if i + 1 < n || self.activate_last {
-                h = self.activation.apply(&h)?;
-            }
+            let act = (i + 1 < n || self.activate_last).then_some(self.activation);
+            h = match layer.bias() {
+                // One op per layer: matmul, bias and activation fused (forward and backward).
+                Some(bias) => fused_linear::linear(&h, layer.weight(), bias, act)?,
+                None => {
+                    let y = layer.forward(&h)?;
+                    match act {
+                        Some(a) => a.apply(&y)?,
+                        None => y,
+                    }
+                }
+            };
         }
         Ok(h)
     }

@@ -10,6 +10,7 @@ pub mod conv;
 pub mod distributions;
 pub mod exploration;
 pub mod fast_tanh;
+pub mod fused_linear;
 pub mod init;
 pub mod lstm;
 pub mod mlp;
@@ -31,6 +32,7 @@ pub use squashed_gaussian::{SquashedGaussianActor, SquashedGaussianOutput, Squas
 pub use twin_q::{TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, TwinQ, TwinQSpec};
 
 use candle_core::{DType, Storage, Tensor};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::{HerdError, Result};
 
@@ -64,4 +66,21 @@ pub fn as_f32(t: &Tensor) -> Result<Tensor> {
 pub unsafe fn set_matmul_threads(n: usize) {
     // SAFETY: upheld by the caller, as documented above.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string()) }
+    MATMUL_THREADS.store(n.max(1), Ordering::Relaxed);
 }
+
+/// The thread count herd's own fused layers use ([`fused_linear`]): what
+/// [`set_matmul_threads`] set, else Candle's reading of the environment, read once (Candle
+/// reads it on every matmul, a `getenv` that cost ~2 % of a small forward pass).
+pub(crate) fn matmul_threads() -> usize {
+    match MATMUL_THREADS.load(Ordering::Relaxed) {
+        0 => {
+            let n = candle_core::utils::get_num_threads().max(1);
+            MATMUL_THREADS.store(n, Ordering::Relaxed);
+            n
+        }
+        n => n,
+    }
+}
+
+static MATMUL_THREADS: AtomicUsize = AtomicUsize::new(0);
