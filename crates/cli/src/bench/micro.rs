@@ -331,31 +331,33 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
     let spec = PolicySpec::new(4, Space::Discrete { n: 2 });
     let policy = ActorCritic::new(spec.clone(), 0)?;
     let shared = ActorCritic::new(PolicySpec { shared_torso: true, ..spec.clone() }, 0)?;
-    for matmul_threads in [1usize, 2] {
-        // SAFETY: the benchmark runs on one thread here; no other thread touches the environment.
-        unsafe { herd_core::policy::set_matmul_threads(matmul_threads) };
-        for (label, p) in [("separate", &policy), ("shared", &shared)] {
-            for b in [1usize, 16, 256, 1024] {
-                let obs: Vec<f32> = (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
-                let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
-                let mut out = ActBatch::default();
-                let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
-                emit(Measurement {
-                    suite: "policy",
-                    name: "act (forward + sample)".into(),
-                    params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads}),
-                    value: sec * 1e6,
-                    min: lo * 1e6,
-                    max: hi * 1e6,
-                    unit: "us/call",
-                    repeats: opts.repeats,
-                });
-            }
+    // As the binaries run: matmuls on one thread (`herd` set it at start-up) and Rayon's
+    // global pool, which Candle's convolution and elementwise kernels share, of one thread
+    // too. The pool is sized by `RAYON_NUM_THREADS` when something first uses it; built here,
+    // its size no longer depends on which kernel of which suite happens to come first.
+    // (`herd bench all` may have built it before: `pool_threads` says what it has.)
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
+    let matmul_threads = herd_core::policy::matmul_threads();
+    let pool_threads = rayon::current_num_threads();
+    for (label, p) in [("separate", &policy), ("shared", &shared)] {
+        for b in [1usize, 16, 256, 1024] {
+            let obs: Vec<f32> = (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
+            let mut out = ActBatch::default();
+            let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
+            emit(Measurement {
+                suite: "policy",
+                name: "act (forward + sample)".into(),
+                params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads, "pool_threads": pool_threads}),
+                value: sec * 1e6,
+                min: lo * 1e6,
+                max: hi * 1e6,
+                unit: "us/call",
+                repeats: opts.repeats,
+            });
         }
     }
-    // SAFETY: as above.
-    unsafe { herd_core::policy::set_matmul_threads(1) };
-    for b in [256usize, 2048] {
+    for b in [256usize, 512, 2048] {
         let p = ActorCritic::new(spec.clone(), 0)?;
         let mut opt = Optimizer::new(OptimizerKind::adam(), p.params())?;
         let obs = Tensor::from_vec(
@@ -374,7 +376,7 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
         emit(Measurement {
             suite: "policy",
             name: "train step (loss+backward+adam)".into(),
-            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": 1}),
+            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": matmul_threads, "pool_threads": pool_threads}),
             value: sec * 1e6,
             min: lo * 1e6,
             max: hi * 1e6,

@@ -72,7 +72,7 @@ pub unsafe fn set_matmul_threads(n: usize) {
 /// The thread count herd's own fused layers use ([`fused_linear`]): what
 /// [`set_matmul_threads`] set, else Candle's reading of the environment, read once (Candle
 /// reads it on every matmul, a `getenv` that cost ~2 % of a small forward pass).
-pub(crate) fn matmul_threads() -> usize {
+pub fn matmul_threads() -> usize {
     match MATMUL_THREADS.load(Ordering::Relaxed) {
         0 => {
             let n = candle_core::utils::get_num_threads().max(1);
