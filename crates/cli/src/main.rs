@@ -116,6 +116,11 @@ enum Command {
         /// intake: seconds measured per point (after a warm-up: a second, and until the first credits' rollouts are dealt with).
         #[arg(long, default_value_t = 5.0)]
         intake_seconds: f64,
+        /// policy: where the 64×64 actor-critic's rows run: cpu, or cuda:N in a build with
+        /// `--features cuda` (the convolutional and LSTM rows run on the CPU only and are
+        /// skipped on a GPU).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// The environments this build can step, and checks of one (`list`, `check`).
     #[command(subcommand)]
@@ -176,6 +181,7 @@ fn run(command: Command) -> Result<()> {
             intake_trainer,
             intake_config,
             intake_seconds,
+            device,
         } => {
             let learning = bench::learning::LearningOptions { seeds, presets, keep_runs, configs_dir };
             let trainers = match intake_trainer.as_str() {
@@ -188,7 +194,7 @@ fn run(command: Command) -> Result<()> {
                 config: intake_config,
                 seconds: intake_seconds,
             };
-            let opts = BenchOptions { repeat_seconds, repeats, json, learning, intake };
+            let opts = BenchOptions { repeat_seconds, repeats, json, learning, intake, device };
             let suites: &[&str] =
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };
             for s in suites {

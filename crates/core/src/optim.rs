@@ -273,7 +273,7 @@ impl Optimizer {
                     }
                 }
             }
-            var.set(&Tensor::from_slice(theta.as_slice(), var.shape(), &Device::Cpu)?)?;
+            var.set(&Tensor::from_slice(theta.as_slice(), var.shape(), var.device())?)?;
         }
         Ok(StepStats { grad_norm, clipped: scale < 1.0 })
     }

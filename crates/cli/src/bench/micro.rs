@@ -31,6 +31,8 @@ pub(crate) struct BenchOptions {
     pub learning: super::learning::LearningOptions,
     /// Fleet sizes and trainers of the `intake` suite.
     pub intake: super::intake::IntakeOptions,
+    /// The `policy` suite's device (`learner.device`'s names).
+    pub device: String,
 }
 
 /// One result.
@@ -328,9 +330,11 @@ fn bench_advantage(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> R
 
 /// Forward passes and train steps of CleanRL's 64×64 actor-critic on CartPole shapes.
 fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
+    let device = herd_learner::config::device::open(&opts.device)?;
+    let dev = &device;
     let spec = PolicySpec::new(4, Space::Discrete { n: 2 });
-    let policy = ActorCritic::new(spec.clone(), 0)?;
-    let shared = ActorCritic::new(PolicySpec { shared_torso: true, ..spec.clone() }, 0)?;
+    let policy = ActorCritic::new_on(spec.clone(), 0, dev)?;
+    let shared = ActorCritic::new_on(PolicySpec { shared_torso: true, ..spec.clone() }, 0, dev)?;
     // As the binaries run: matmuls on one thread (`herd` set it at start-up) and Rayon's
     // global pool, which Candle's convolution and elementwise kernels share, of one thread
     // too. The pool is sized by `RAYON_NUM_THREADS` when something first uses it; built here,
@@ -348,7 +352,7 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             emit(Measurement {
                 suite: "policy",
                 name: "act (forward + sample)".into(),
-                params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads, "pool_threads": pool_threads}),
+                params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device}),
                 value: sec * 1e6,
                 min: lo * 1e6,
                 max: hi * 1e6,
@@ -358,17 +362,16 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
         }
     }
     for b in [256usize, 512, 2048] {
-        let p = ActorCritic::new(spec.clone(), 0)?;
+        let p = ActorCritic::new_on(spec.clone(), 0, dev)?;
         let mut opt = Optimizer::new(OptimizerKind::adam(), p.params())?;
         let obs = Tensor::from_vec(
             (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect::<Vec<f32>>(),
             (b, 4),
-            &Device::Cpu,
+            dev,
         )?;
-        let actions = Tensor::from_vec((0..b as u32).map(|i| i % 2).collect::<Vec<u32>>(), b, &Device::Cpu)?;
-        let adv =
-            Tensor::from_vec((0..b).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), b, &Device::Cpu)?;
-        let target = Tensor::from_vec((0..b).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), b, &Device::Cpu)?;
+        let actions = Tensor::from_vec((0..b as u32).map(|i| i % 2).collect::<Vec<u32>>(), b, dev)?;
+        let adv = Tensor::from_vec((0..b).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), b, dev)?;
+        let target = Tensor::from_vec((0..b).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), b, dev)?;
         let (sec, lo, hi) = time_per_call(opts, || {
             let out = p.forward(&obs)?;
             impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
@@ -376,13 +379,17 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
         emit(Measurement {
             suite: "policy",
             name: "train step (loss+backward+adam)".into(),
-            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": matmul_threads, "pool_threads": pool_threads}),
+            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device}),
             value: sec * 1e6,
             min: lo * 1e6,
             max: hi * 1e6,
             unit: "us/call",
             repeats: opts.repeats,
         });
+    }
+    if !device.is_cpu() {
+        // The LSTM and convolutional policies' fused ops have CPU kernels only.
+        return Ok(());
     }
     bench_recurrent(opts, emit)?;
     bench_conv(opts, emit)

@@ -214,9 +214,25 @@ fn torso_features(torso: Option<&Mlp>, obs: &Tensor) -> Result<Tensor> {
 impl ActorCritic {
     /// A freshly initialised policy; `seed` fixes the initial weights.
     pub fn new(spec: PolicySpec, seed: u64) -> Result<Self> {
+        Self::new_on(spec, seed, &Device::Cpu)
+    }
+
+    /// [`ActorCritic::new`] with the parameters on `device` (a learner's `learner.device`):
+    /// the same initial values on every device. Inputs are moved to it in the forward pass.
+    /// Convolutional and recurrent policies run on the CPU only: their fused ops (im2col,
+    /// max-pool, the LSTM's pointwise op) have CPU kernels alone.
+    pub fn new_on(spec: PolicySpec, seed: u64, device: &Device) -> Result<Self> {
         spec.validate()?;
+        if !device.is_cpu() && (spec.conv.is_some() || spec.recurrent.is_some()) {
+            return Err(HerdError::InvalidParameter {
+                op: "ActorCritic::new_on",
+                name: "device",
+                value: format!("{device:?}"),
+                allowed: "the CPU for convolutional and recurrent policies (their fused ops have CPU kernels only)",
+            });
+        }
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        let mut params = ParamStore::new();
+        let mut params = ParamStore::on(device);
         let encoder = match &spec.conv {
             Some(c) => Some(ConvEncoder::new(&mut params, "conv", c, &mut rng)?),
             None => None,
@@ -331,8 +347,13 @@ impl ActorCritic {
     fn encode(&self, obs: &Tensor) -> Result<Tensor> {
         match &self.encoder {
             Some(e) => e.forward(obs),
-            None => super::as_f32(obs),
+            None => super::as_f32(&obs.to_device(self.params.device())?),
         }
+    }
+
+    /// Where the parameters live (and the forward pass runs).
+    pub fn device(&self) -> &Device {
+        self.params.device()
     }
 
     fn not_recurrent(&self, op: &'static str) -> HerdError {

@@ -11,8 +11,11 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 
 use crate::Result;
 
-/// `tanh(x)` elementwise, with a gradient.
+/// `tanh(x)` elementwise, with a gradient (off the CPU: Candle's own `tanh`).
 pub fn tanh(x: &Tensor) -> Result<Tensor> {
+    if !x.device().is_cpu() {
+        return Ok(x.tanh()?);
+    }
     Ok(x.contiguous()?.apply_op1(FastTanh)?)
 }
 

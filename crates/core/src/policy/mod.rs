@@ -31,14 +31,15 @@ pub use qnet::{QNetSpec, QNetwork};
 pub use squashed_gaussian::{SquashedGaussianActor, SquashedGaussianOutput, SquashedGaussianSpec};
 pub use twin_q::{TWIN_Q_FORMAT, TWIN_Q_FORMAT_VERSION, TwinQ, TwinQSpec};
 
-use candle_core::{DType, Storage, Tensor};
+use candle_core::{DType, Device, Storage, Tensor};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::{HerdError, Result};
 
-/// Runs `f` on the f32 contents of a CPU tensor without copying them (after making the
-/// tensor contiguous, which is free when it already is).
+/// Runs `f` on the f32 contents of a tensor: in place for a CPU tensor (after making it
+/// contiguous, which is free when it already is), else after copying it to the host.
 pub fn with_f32_slice<T>(t: &Tensor, f: impl FnOnce(&[f32]) -> T) -> Result<T> {
+    let t = if t.device().is_cpu() { t.clone() } else { t.to_device(&Device::Cpu)? };
     let t = if t.dtype() == DType::F32 { t.contiguous()? } else { t.to_dtype(DType::F32)?.contiguous()? };
     let (storage, layout) = t.storage_and_layout();
     let (start, end) = layout

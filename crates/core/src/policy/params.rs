@@ -55,21 +55,38 @@ pub fn read_spec<S: for<'de> Deserialize<'de>>(
         .map_err(|e| HerdError::format(source, format!("invalid {format} spec: {e}")))
 }
 
-/// Trainable parameters by name.
-#[derive(Debug, Clone, Default)]
+/// Trainable parameters by name, all on one device.
+#[derive(Debug, Clone)]
 pub struct ParamStore {
     vars: BTreeMap<String, Var>,
+    device: Device,
+}
+
+impl Default for ParamStore {
+    fn default() -> Self {
+        Self::on(&Device::Cpu)
+    }
 }
 
 impl ParamStore {
-    /// An empty store.
+    /// An empty store on the CPU.
     pub fn new() -> Self {
         Self::default()
     }
 
+    /// An empty store whose parameters will live on `device`.
+    pub fn on(device: &Device) -> Self {
+        Self { vars: BTreeMap::new(), device: device.clone() }
+    }
+
+    /// Where the parameters live.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// Adds a parameter initialised from `data` (row-major, f32) with `shape`.
     pub fn add(&mut self, name: impl Into<String>, data: Vec<f32>, shape: &[usize]) -> Result<Tensor> {
-        let var = Var::from_vec(data, shape, &Device::Cpu)?;
+        let var = Var::from_vec(data, shape, &self.device)?;
         let t = var.as_tensor().clone();
         self.vars.insert(name.into(), var);
         Ok(t)
@@ -105,7 +122,7 @@ impl ParamStore {
     pub fn copy_from(&self, other: &ParamStore) -> Result<()> {
         self.check_same_layout(other, "ParamStore::copy_from")?;
         for (name, v) in &self.vars {
-            v.set(other.vars[name].as_tensor())?;
+            v.set(&other.vars[name].as_tensor().to_device(v.device())?)?;
         }
         Ok(())
     }
@@ -114,7 +131,8 @@ impl ParamStore {
     pub fn polyak_from(&self, other: &ParamStore, tau: f64) -> Result<()> {
         self.check_same_layout(other, "ParamStore::polyak_from")?;
         for (name, v) in &self.vars {
-            let mixed = ((v.as_tensor() * (1.0 - tau))? + (other.vars[name].as_tensor() * tau)?)?;
+            let theirs = other.vars[name].as_tensor().to_device(v.device())?;
+            let mixed = ((v.as_tensor() * (1.0 - tau))? + (theirs * tau)?)?;
             v.set(&mixed)?;
         }
         Ok(())
@@ -151,7 +169,7 @@ impl ParamStore {
                     format!("parameter {name:?} has shape {:?}, expected {:?}", t.dims(), var.dims()),
                 ));
             }
-            var.set(&t.to_dtype(var.dtype())?)?;
+            var.set(&t.to_dtype(var.dtype())?.to_device(var.device())?)?;
         }
         Ok((header, tensors))
     }

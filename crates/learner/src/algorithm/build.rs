@@ -7,10 +7,11 @@ use crate::error::Result;
 /// Builds the algorithm a config asks for, freshly initialised from `cfg.seed`.
 pub fn build(cfg: &TrainConfig) -> Result<Box<dyn Algorithm>> {
     Ok(match cfg.algo {
-        Algo::Impala => Box::new(super::impala::ImpalaLearner::new(
+        Algo::Impala => Box::new(super::impala::ImpalaLearner::new_on(
             super::on_policy::policy_spec(cfg)?,
             cfg.impala(),
             cfg.seed,
+            &crate::config::device::open(&cfg.learner.device)?,
         )?),
         Algo::Ppo => Box::new(super::ppo::PpoLearner::new(cfg)?),
         Algo::Dqn => super::dqn::DqnLearner::boxed(cfg)?,

@@ -61,9 +61,14 @@ pub struct ImpalaLearner {
 }
 
 impl ImpalaLearner {
-    /// A new learner with a freshly initialised policy.
+    /// A new learner with a freshly initialised policy on the CPU.
     pub fn new(spec: PolicySpec, cfg: ImpalaConfig, seed: u64) -> Result<Self> {
-        let mut policy = ActorCritic::new(spec, seed)?;
+        Self::new_on(spec, cfg, seed, &Device::Cpu)
+    }
+
+    /// [`ImpalaLearner::new`] with the policy and its updates on `device`.
+    pub fn new_on(spec: PolicySpec, cfg: ImpalaConfig, seed: u64, device: &Device) -> Result<Self> {
+        let mut policy = ActorCritic::new_on(spec, seed, device)?;
         if cfg.normalize_observations {
             policy.obs_norm = Some(RunningMeanStd::new(policy.spec().obs_dim, 10.0));
         }
@@ -96,7 +101,7 @@ impl ImpalaLearner {
         let o = self.policy.spec().obs_dim;
         let batch = Batch::concat(rollouts, o)?;
         let (t, b, n) = (batch.t, batch.b, batch.len());
-        let dev = Device::Cpu;
+        let dev = self.policy.device().clone();
         let trunc_only = batch.truncated_only();
         let done: Vec<bool> = batch.terminated.iter().zip(&batch.truncated).map(|(&a, &b)| a || b).collect();
         let core_inputs = self.policy.core_hidden().map(|hd| batch.core_inputs(hd)).transpose()?;
@@ -131,7 +136,7 @@ impl ImpalaLearner {
         let head = all_head.narrow(0, 0, n)?;
         let values = all_value.narrow(0, 0, n)?;
         let bootstrap: Vec<f32> = all_value.narrow(0, n, b)?.to_vec1()?;
-        let actions_t = actions_tensor(discrete, continuous, n)?;
+        let actions_t = actions_tensor(discrete, continuous, n, &dev)?;
         let logp = self.policy.log_prob(&head, &actions_t)?;
         let logp_v: Vec<f32> = logp.to_vec1()?;
         let values_v: Vec<f32> = values.to_vec1()?;

@@ -34,14 +34,13 @@ pub fn policy_spec(cfg: &TrainConfig) -> Result<PolicySpec> {
     Ok(spec)
 }
 
-/// The batch's actions as a tensor: `[n]` indices or `[n, d]` floats.
-pub fn actions_tensor(discrete: Vec<i64>, continuous: Vec<f32>, n: usize) -> Result<Tensor> {
-    let dev = Device::Cpu;
+/// The batch's actions as a tensor on `dev`: `[n]` indices or `[n, d]` floats.
+pub fn actions_tensor(discrete: Vec<i64>, continuous: Vec<f32>, n: usize, dev: &Device) -> Result<Tensor> {
     Ok(if discrete.is_empty() {
         let d = continuous.len() / n.max(1);
-        Tensor::from_vec(continuous, (n, d), &dev)?
+        Tensor::from_vec(continuous, (n, d), dev)?
     } else {
-        Tensor::from_vec(discrete, n, &dev)?
+        Tensor::from_vec(discrete, n, dev)?
     })
 }
 
@@ -91,7 +90,7 @@ pub fn recurrent_terminal_values(
     let k = final_obs.len() / o;
     let rows: Vec<u32> =
         truncated_only.iter().enumerate().filter(|&(_, &tr)| tr).map(|(i, _)| i as u32).collect();
-    let rows_t = Tensor::from_vec(rows.clone(), rows.len(), &Device::Cpu)?;
+    let rows_t = Tensor::from_vec(rows.clone(), rows.len(), h.device())?;
     let (hk, ck) = (h.detach().index_select(&rows_t, 0)?, c.detach().index_select(&rows_t, 0)?);
     let v = policy.values_from_states(&final_obs.tensor(0..k, o)?, &hk, &ck)?;
     with_f32_slice(&v, |v| {

@@ -32,7 +32,7 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use herd_core::HerdRng;
 use herd_core::advantage::gae::{GaeInput, GaeOutput, GaeParams, gae};
 use herd_core::advantage::truncation::{TruncationInput, TruncationParams, bootstrap_truncated};
@@ -91,7 +91,8 @@ impl PpoLearner {
     /// A fresh learner for `cfg` (algo = "ppo").
     pub fn new(cfg: &TrainConfig) -> Result<Self> {
         let p = cfg.ppo();
-        let mut policy = ActorCritic::new(super::on_policy::policy_spec(cfg)?, cfg.seed)?;
+        let device = crate::config::device::open(&cfg.learner.device)?;
+        let mut policy = ActorCritic::new_on(super::on_policy::policy_spec(cfg)?, cfg.seed, &device)?;
         if p.normalize_observations {
             policy.obs_norm = Some(RunningMeanStd::new(policy.spec().obs_dim, 10.0));
         }
@@ -173,7 +174,7 @@ impl PpoLearner {
         let o = self.policy.spec().obs_dim;
         let batch = Batch::concat(rollouts, o)?;
         let (t, b, n) = (batch.t, batch.b, batch.len());
-        let dev = Device::Cpu;
+        let dev = self.policy.device().clone();
         let gamma = self.cfg.gamma as f32;
         let raw_obs = self.policy.obs_norm.as_ref().map(|_| batch.obs.to_f32(0..n * o));
         let (mut obs, mut final_obs) = (batch.obs.clone(), batch.final_obs.clone());
@@ -185,7 +186,7 @@ impl PpoLearner {
         self.scale_rewards(&batch, &mut rewards);
 
         // Values, bootstrap values and current log-probabilities, without gradients.
-        let obs_all = obs.tensor(0..(t + 1) * b, o)?;
+        let obs_all = obs.tensor(0..(t + 1) * b, o)?.to_device(&dev)?;
         let trunc_only = batch.truncated_only();
         // A recurrent policy: every column's carried initial state, and where its state is
         // zeroed (before the observation after each end flag).
@@ -204,7 +205,7 @@ impl PpoLearner {
         };
         let values_v: Vec<f32> = out.value.narrow(0, 0, n)?.to_vec1()?;
         let bootstrap: Vec<f32> = out.value.narrow(0, n, b)?.to_vec1()?;
-        let actions_t = actions_tensor(batch.discrete.clone(), batch.continuous.clone(), n)?;
+        let actions_t = actions_tensor(batch.discrete.clone(), batch.continuous.clone(), n, &dev)?;
 
         let (advantages, returns) = match self.cfg.mode {
             PpoMode::Sync => {

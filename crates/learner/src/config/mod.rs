@@ -11,6 +11,7 @@
 //! written in one place, `check.rs`. What ties sections together is checked here.
 
 mod check;
+pub mod device;
 mod preset;
 mod sections;
 mod show;
@@ -203,6 +204,17 @@ impl TrainConfig {
         c.section("actors", |c| self.actors.check(c));
         c.section("policy", |c| self.policy.check(c));
         self.check_sections_match_algo(&mut c);
+        if self.learner.device != "cpu" {
+            let ok = matches!(self.algo, Algo::Impala | Algo::Ppo)
+                && self.policy.conv.is_none()
+                && self.policy.recurrent.is_none();
+            c.require(
+                ok,
+                "learner.device",
+                format_args!("{:?}", self.learner.device),
+                "\"cpu\" for dqn, sac and convolutional or recurrent policies (their GPU path is not built yet)",
+            );
+        }
         if self.learner.deterministic {
             c.require(
                 self.actors.count == 1,
@@ -395,6 +407,32 @@ mod tests {
         assert!(e.contains("server.max_rollout_streams = 4") && e.contains("≥ actors.count (8)"), "{e}");
         let sets = ["actors.count=8".to_string(), "server.max_rollout_streams=8".to_string()];
         TrainConfig::parse(MINIMAL, &sets).unwrap();
+    }
+
+    /// `learner.device`: the CPU by default and on request; a GPU refused by a CPU build with
+    /// the feature to build, and for the algorithms and policies without a GPU path in any
+    /// build; a malformed name with what is allowed.
+    #[test]
+    fn the_learner_device_is_checked_when_the_config_loads() {
+        assert_eq!(TrainConfig::parse(MINIMAL, &[]).unwrap().learner.device, "cpu");
+        TrainConfig::parse(MINIMAL, &["learner.device=cpu".into()]).unwrap();
+        let e = TrainConfig::parse(MINIMAL, &["learner.device=gpu0".into()]).unwrap_err().to_string();
+        assert!(e.contains("learner.device = \"gpu0\"") && e.contains("\"cpu\" or \"cuda:N\""), "{e}");
+        let gpu = TrainConfig::parse(MINIMAL, &["learner.device=cuda:0".into()]);
+        if cfg!(feature = "cuda") {
+            gpu.unwrap();
+        } else {
+            let e = gpu.unwrap_err().to_string();
+            assert!(e.contains("built without CUDA") && e.contains("--features cuda"), "{e}");
+        }
+        let dqn = MINIMAL.replace("algo = \"impala\"", "algo = \"dqn\"");
+        assert_ne!(dqn, MINIMAL);
+        let e = TrainConfig::parse(&dqn, &["learner.device=cuda:0".into()]).unwrap_err().to_string();
+        assert!(e.contains("\"cpu\" for dqn, sac and convolutional or recurrent policies"), "{e}");
+        let lstm =
+            ["learner.device=cuda:0".into(), "policy.recurrent={ kind = \"lstm\", hidden = 64 }".into()];
+        let e = TrainConfig::parse(MINIMAL, &lstm).unwrap_err().to_string();
+        assert!(e.contains("convolutional or recurrent policies"), "{e}");
     }
 
     #[test]

@@ -340,6 +340,10 @@ pub struct LearnerConfig {
     /// Deterministic mode: one actor, which waits for each new weights version before its
     /// next unroll; the same seed then gives bit-identical parameters, also across a resume.
     pub deterministic: bool,
+    /// Where the trainer's networks live and its updates run: `"cpu"`, or `"cuda:N"` (GPU N;
+    /// `"cuda"` is GPU 0) in a herd built with `--features cuda`, for IMPALA and PPO with
+    /// MLP policies. Actors always act on their CPU.
+    pub device: String,
 }
 
 impl Default for LearnerConfig {
@@ -352,6 +356,7 @@ impl Default for LearnerConfig {
             checkpoint_every_seconds: 30.0,
             keep_checkpoints: 3,
             deterministic: false,
+            device: "cpu".into(),
         }
     }
 }
@@ -363,6 +368,9 @@ impl LearnerConfig {
         c.at_least("publish_every", self.publish_every, 1);
         c.positive("checkpoint_every_seconds", self.checkpoint_every_seconds);
         c.at_least("keep_checkpoints", self.keep_checkpoints, 1);
+        if let Err(why) = super::super::device::parse(&self.device) {
+            c.require(false, "device", format_args!("{:?}", self.device), why);
+        }
     }
 }
 
