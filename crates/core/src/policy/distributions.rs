@@ -11,8 +11,12 @@ use crate::Result;
 /// ½·ln(2π), the Gaussian log-density constant.
 pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
 
-/// `log π(a)` for a categorical over `logits` `[B, n]` and actions `[B]` (u32/i64): `[B]`.
+/// `log π(a)` for a categorical over `logits` `[B, n]` and actions `[B]` (u8/u32/i64): `[B]`.
+/// f32 logits on the CPU take the fused op of [`super::fused_categorical`].
 pub fn categorical_log_prob(logits: &Tensor, actions: &Tensor) -> Result<Tensor> {
+    if super::fused_categorical::applies(logits) && actions.device().is_cpu() {
+        return super::fused_categorical::log_prob(logits, actions);
+    }
     let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
     let idx = actions.to_dtype(DType::U32)?.unsqueeze(1)?;
     Ok(logp.gather(&idx, 1)?.squeeze(1)?)
@@ -20,6 +24,9 @@ pub fn categorical_log_prob(logits: &Tensor, actions: &Tensor) -> Result<Tensor>
 
 /// Entropy `−Σ p log p` of a categorical over `logits` `[B, n]`: `[B]`.
 pub fn categorical_entropy(logits: &Tensor) -> Result<Tensor> {
+    if super::fused_categorical::applies(logits) {
+        return super::fused_categorical::entropy(logits);
+    }
     let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
     Ok((logp.exp()? * &logp)?.sum(D::Minus1)?.neg()?)
 }

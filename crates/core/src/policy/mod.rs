@@ -10,6 +10,7 @@ pub mod conv;
 pub mod distributions;
 pub mod exploration;
 pub mod fast_tanh;
+pub mod fused_categorical;
 pub mod fused_linear;
 pub mod init;
 pub mod lstm;
