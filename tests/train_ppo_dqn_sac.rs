@@ -57,13 +57,16 @@ fn run_preset(name: &str, preset: &str, extra: &str, eval: bool) -> serde_json::
 }
 
 /// Every accepted rollout was trained on, dropped with a counted reason, or was still queued
-/// when the budget ran out (the queue holds at most a few).
+/// when the budget ran out (the queue holds at most a few). `rejected` also counts what the
+/// boundary refused before accepting anything (a failed stream, a stale rollout), so it
+/// bounds the accepted rollouts dropped from above: trained ≤ accepted, and at most a few
+/// accepted rollouts are neither trained nor counted.
 fn check_counts(s: &serde_json::Value) {
     let accepted = s["rollouts_accepted"].as_u64().unwrap();
     let trained = s["rollouts_trained"].as_u64().unwrap();
     let dropped: u64 = s["rejected"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
-    assert!(trained > 0 && trained + dropped <= accepted, "{s}");
-    assert!(accepted - trained - dropped <= 8, "rollouts unaccounted for: {s}");
+    assert!(trained > 0 && trained <= accepted, "{s}");
+    assert!(accepted.saturating_sub(trained + dropped) <= 8, "rollouts unaccounted for: {s}");
 }
 
 #[test]
