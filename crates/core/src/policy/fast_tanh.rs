@@ -7,7 +7,7 @@
 //! ±7.9053, absolute error below 5e-7 over the whole line) in a loop LLVM vectorises, and its
 //! backward pass `∂tanh(x) = 1 − tanh(x)²` in one fused loop too.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Storage, Tensor};
 
 use crate::Result;
 
@@ -128,6 +128,23 @@ pub(crate) fn contiguous<'a, T>(s: &'a [T], layout: &Layout) -> candle_core::Res
     match layout.contiguous_offsets() {
         Some((a, b)) => Ok(&s[a..b]),
         None => candle_core::bail!("herd-fast-tanh: non-contiguous input {layout:?}"),
+    }
+}
+
+/// The f32 elements of a contiguous CPU storage; `what` names the input in the error.
+pub(crate) fn f32_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    match s {
+        CpuStorage::F32(v) => contiguous(v, l),
+        _ => candle_core::bail!("herd fused op: {what} is not f32"),
+    }
+}
+
+/// The f32 elements of a tensor's storage, which must be on the CPU (a backward pass reads
+/// the forward's tensors in place).
+pub(crate) fn cpu_f32<'a>(s: &'a Storage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    match s {
+        Storage::Cpu(c) => f32_of(c, l, what),
+        _ => candle_core::bail!("herd fused op: {what} is not on the CPU"),
     }
 }
 

@@ -21,7 +21,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 
-use super::fast_tanh::contiguous;
+use super::fast_tanh::{contiguous, cpu_f32, f32_of};
 use crate::Result;
 
 /// Whether `logits` can take the fused ops: `[B, n]` f32 on the CPU.
@@ -57,10 +57,7 @@ fn log_softmax_row(z: &[f32], out: &mut [f32]) {
 /// The logits' values, rows and width.
 fn logits_of<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<(&'a [f32], usize, usize)> {
     let (rows, n) = l.shape().dims2()?;
-    match s {
-        CpuStorage::F32(v) => Ok((contiguous(v, l)?, rows, n)),
-        _ => candle_core::bail!("herd-categorical: logits are not f32"),
-    }
+    Ok((f32_of(s, l, "logits")?, rows, n))
 }
 
 /// The action indices, each checked against the number of categories `n`.
@@ -68,27 +65,15 @@ fn actions_of(s: &CpuStorage, l: &Layout, rows: usize, n: usize) -> candle_core:
     if l.shape().elem_count() != rows || l.shape().rank() != 1 {
         candle_core::bail!("herd-categorical: actions {:?} for {rows} rows of logits", l.shape());
     }
-    let idx: Vec<i64> = match s {
-        CpuStorage::U8(v) => contiguous(v, l)?.iter().map(|&a| a as i64).collect(),
-        CpuStorage::U32(v) => contiguous(v, l)?.iter().map(|&a| a as i64).collect(),
-        CpuStorage::I64(v) => contiguous(v, l)?.to_vec(),
-        _ => candle_core::bail!("herd-categorical: actions must be u8, u32 or i64 indices"),
+    let index = |a: i64| match usize::try_from(a) {
+        Ok(a) if a < n => Ok(a),
+        _ => candle_core::bail!("herd-categorical: action {a} outside 0..{n}"),
     };
-    idx.into_iter()
-        .map(|a| match usize::try_from(a) {
-            Ok(a) if a < n => Ok(a),
-            _ => candle_core::bail!("herd-categorical: action {a} outside 0..{n}"),
-        })
-        .collect()
-}
-
-/// The f32 values of a CPU tensor, copied out contiguous (the backward pass's inputs).
-fn cpu_f32_of(t: &Tensor) -> candle_core::Result<Vec<f32>> {
-    let t = t.contiguous()?;
-    let (s, l) = t.storage_and_layout();
-    match &*s {
-        candle_core::Storage::Cpu(CpuStorage::F32(v)) => Ok(contiguous(v, l)?.to_vec()),
-        _ => candle_core::bail!("herd-categorical: expected an f32 CPU tensor"),
+    match s {
+        CpuStorage::U8(v) => contiguous(v, l)?.iter().map(|&a| index(a.into())).collect(),
+        CpuStorage::U32(v) => contiguous(v, l)?.iter().map(|&a| index(a.into())).collect(),
+        CpuStorage::I64(v) => contiguous(v, l)?.iter().map(|&a| index(a)).collect(),
+        _ => candle_core::bail!("herd-categorical: actions must be u8, u32 or i64 indices"),
     }
 }
 
@@ -125,19 +110,19 @@ impl CustomOp2 for LogProb {
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (rows, n) = logits.dims2()?;
-        let z = cpu_f32_of(logits)?;
-        let g = cpu_f32_of(grad_res)?;
-        let acts = {
-            let a = actions.contiguous()?;
-            let (s, l) = a.storage_and_layout();
-            match &*s {
-                candle_core::Storage::Cpu(c) => actions_of(c, l, rows, n)?,
-                _ => candle_core::bail!("herd-categorical: actions are not on the CPU"),
-            }
+        let grad = grad_res.contiguous()?;
+        let (z_store, z_layout) = logits.storage_and_layout();
+        let (g_store, g_layout) = grad.storage_and_layout();
+        let (a_store, a_layout) = actions.storage_and_layout();
+        let z = cpu_f32(&z_store, z_layout, "logits")?;
+        let g = cpu_f32(&g_store, g_layout, "gradient")?;
+        let acts = match &*a_store {
+            candle_core::Storage::Cpu(c) => actions_of(c, a_layout, rows, n)?,
+            _ => candle_core::bail!("herd-categorical: actions are not on the CPU"),
         };
         let mut dz = vec![0.0f32; rows * n];
         for (((row, d), &a), &g) in
-            z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(&acts).zip(&g)
+            z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(&acts).zip(g)
         {
             log_softmax_row(row, d);
             // d ← g · ([j = a] − p_j)
@@ -168,12 +153,15 @@ impl CustomOp1 for Entropy {
 
     fn bwd(&self, logits: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (rows, n) = logits.dims2()?;
-        let z = cpu_f32_of(logits)?;
-        let h = cpu_f32_of(res)?;
-        let g = cpu_f32_of(grad_res)?;
+        let grad = grad_res.contiguous()?;
+        let (z_store, z_layout) = logits.storage_and_layout();
+        let (h_store, h_layout) = res.storage_and_layout();
+        let (g_store, g_layout) = grad.storage_and_layout();
+        let z = cpu_f32(&z_store, z_layout, "logits")?;
+        let h = cpu_f32(&h_store, h_layout, "entropy")?;
+        let g = cpu_f32(&g_store, g_layout, "gradient")?;
         let mut dz = vec![0.0f32; rows * n];
-        for (((row, d), &h), &g) in
-            z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(&h).zip(&g)
+        for (((row, d), &h), &g) in z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(h).zip(g)
         {
             log_softmax_row(row, d);
             // d ← −g · p_j (ℓ_j + H)

@@ -20,10 +20,12 @@
 //! Only contiguous f32 tensors on the CPU take this path; anything else (f64, a GPU device)
 //! goes through Candle's generic ops, which give the same values up to rounding.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Module, Shape, Storage, Tensor};
+use std::borrow::Cow;
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Module, Shape, Tensor};
 use gemm::{Parallelism, gemm};
 
-use super::fast_tanh::{contiguous, tanh_grad_into, tanh_in_place};
+use super::fast_tanh::{cpu_f32, f32_of, tanh_grad_into, tanh_in_place};
 use super::mlp::Activation;
 use crate::Result;
 
@@ -47,22 +49,6 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Activation>) -> Re
 
 struct FusedLinear {
     act: Option<Activation>,
-}
-
-/// The CPU slice of an f32 tensor, contiguous (the op's inputs are made contiguous first).
-fn f32_of<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    match s {
-        CpuStorage::F32(v) => contiguous(v, l),
-        _ => candle_core::bail!("herd-fused-linear: {what} is not f32"),
-    }
-}
-
-/// The f32 elements of a CPU storage (the backward pass reads the forward's tensors in place).
-fn cpu_f32<'a>(s: &'a Storage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    match s {
-        Storage::Cpu(c) => f32_of(c, l, what),
-        _ => candle_core::bail!("herd-fused-linear: {what} is not on the CPU"),
-    }
 }
 
 /// Products below this many multiply-adds run on the calling thread whatever the thread
@@ -185,14 +171,16 @@ impl CustomOp3 for FusedLinear {
         let (xv, wv) = (cpu_f32(&x_store, x_layout, "x")?, cpu_f32(&w_store, w_layout, "weight")?);
 
         // g' = g ⊙ act'(y): tanh' = 1 − y², relu' = [y > 0].
-        let gp: Vec<f32> = match self.act {
-            None => g.to_vec(),
+        let gp: Cow<'_, [f32]> = match self.act {
+            None => Cow::Borrowed(g),
             Some(Activation::Tanh) => {
                 let mut gp = Vec::new();
                 tanh_grad_into(y, g, &mut gp);
-                gp
+                Cow::Owned(gp)
             }
-            Some(Activation::Relu) => g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect(),
+            Some(Activation::Relu) => {
+                Cow::Owned(g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect())
+            }
         };
         let mut db = vec![0.0f32; fan_out];
         for row in gp.chunks_exact(fan_out) {

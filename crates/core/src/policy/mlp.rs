@@ -1,6 +1,6 @@
 //! A multilayer perceptron built from candle-nn `Linear` layers with orthogonal init.
 
-use candle_core::{Module, Tensor};
+use candle_core::Tensor;
 use candle_nn::Linear;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::fused_linear;
 use super::init::orthogonal;
 use super::params::ParamStore;
-use crate::Result;
+use crate::{HerdError, Result};
 
 /// Hidden-layer nonlinearity.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -81,17 +81,10 @@ impl Mlp {
         let n = self.layers.len();
         for (i, layer) in self.layers.iter().enumerate() {
             let act = (i + 1 < n || self.activate_last).then_some(self.activation);
-            h = match layer.bias() {
-                // One op per layer: matmul, bias and activation fused (forward and backward).
-                Some(bias) => fused_linear::linear(&h, layer.weight(), bias, act)?,
-                None => {
-                    let y = layer.forward(&h)?;
-                    match act {
-                        Some(a) => a.apply(&y)?,
-                        None => y,
-                    }
-                }
-            };
+            // One op per layer: matmul, bias and activation fused (forward and backward).
+            let bias =
+                layer.bias().ok_or_else(|| HerdError::shape("Mlp::forward", "a layer without a bias"))?;
+            h = fused_linear::linear(&h, layer.weight(), bias, act)?;
         }
         Ok(h)
     }
