@@ -29,7 +29,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::collections::BTreeMap;
 
-use herd_core::env::{Action, ClassicEnv, Env, MountainCarContinuous, Pendulum, Seeding, make, make_seeded};
+use herd_core::env::{
+    Action, ClassicEnv, Env, LANES, MountainCarContinuous, Pendulum, Seeding, make, make_seeded,
+};
 use herd_core::{HerdError, Space};
 use serde_json::Value;
 
@@ -293,6 +295,82 @@ fn every_reference_trajectory_matches_gymnasium() {
         failures.len(),
         shown.join("\n")
     );
+}
+
+/// Steps [`LANES`] copies of `env` together through [`Env::step_lanes`] (CartPole's vectorised
+/// kernel) along the case's actions and compares every lane with the reference, as `replay`
+/// does for `step_into`. `None` where this CPU has no kernel.
+fn replay_lanes<E: Env + Clone>(env: &E, case: &Value, ctx: &str) -> Option<Deviations> {
+    let actions = array(case, "actions", ctx);
+    let obs = array(case, "obs", ctx);
+    let rewards = common::f64s(field(case, "rewards", ctx));
+    let terminated = common::bools(field(case, "terminated", ctx));
+    let truncated = common::bools(field(case, "truncated", ctx));
+    let states = array(case, "states", ctx);
+    let mut lanes: [E; LANES] = std::array::from_fn(|_| env.clone());
+    let d = env.obs_dim();
+    let mut rows = vec![0.0f32; LANES * d];
+    let mut dev = Deviations::default();
+    for t in 0..actions.len() {
+        let ctx = format!("{ctx} step {t} (lanes)");
+        let action = StoredAction::parse(&actions[t], &ctx);
+        let outcomes = E::step_lanes(lanes.each_mut(), [action.as_action(); LANES], &mut rows)?;
+        for (k, ((lane, outcome), row)) in lanes.iter().zip(outcomes).zip(rows.chunks_exact(d)).enumerate() {
+            let ctx = format!("{ctx} lane {k}");
+            dev.steps += 1;
+            dev.obs(&ctx, row, &common::f64s(&obs[t]));
+            dev.obs(&ctx, &observe(lane), &common::f64s(&obs[t]));
+            dev.reward(&ctx, outcome.reward, rewards[t]);
+            dev.flag(&ctx, "terminated", outcome.terminated, terminated[t]);
+            dev.flag(&ctx, "truncated", outcome.truncated, truncated[t]);
+            dev.state(&ctx, &lane.state(), &common::f64s(&states[t]));
+        }
+    }
+    Some(dev)
+}
+
+#[test]
+fn cartpole_reference_trajectories_match_through_the_vectorised_kernel() {
+    // The kernel's sin/cos are certified to be the libm's, so every CartPole case of the file
+    // replays exactly, LANES lanes at a time, as it does through `step_into` above.
+    let doc = common::load(REFERENCE_FILE);
+    let env_doc = doc.get("envs").and_then(|e| e.get("CartPole-v1")).expect("CartPole-v1 cases");
+    let id = "CartPole-v1";
+    let mut total = Deviations::default();
+    let mut cases = 0;
+    for kind in ["seeded", "from_state", "continue_after_terminated"] {
+        for (i, case) in env_doc.get(kind).and_then(Value::as_array).into_iter().flatten().enumerate() {
+            let ctx = format!("{id} {kind} #{i}");
+            let mut env = make(id, 0).unwrap();
+            let dev = match kind {
+                "seeded" => {
+                    env.reset(Some(field(case, "seed", &ctx).as_u64().unwrap()));
+                    env.set_state(&common::f64s(field(case, "reset_state", &ctx))).unwrap();
+                    replay_lanes(&env, case, &ctx)
+                }
+                "from_state" => {
+                    env.reset(Some(0));
+                    env.set_state(&common::f64s(field(case, "state", &ctx))).unwrap();
+                    replay_lanes(&env, case, &ctx)
+                }
+                _ => {
+                    env.reset(Some(0));
+                    env.inner_mut().set_state(&common::f64s(field(case, "state", &ctx))).unwrap();
+                    replay_lanes(env.inner(), case, &ctx)
+                }
+            };
+            let Some(dev) = dev else {
+                println!("no vectorised CartPole kernel on this CPU: nothing to compare");
+                return;
+            };
+            total.merge(dev);
+            cases += 1;
+        }
+    }
+    assert!(cases > 0, "no CartPole-v1 cases");
+    println!("{cases} cases, {} lane-steps, max|Δstate| {:e}", total.steps, total.state);
+    let shown: Vec<_> = total.failures.iter().take(MAX_REPORTED).cloned().collect();
+    assert!(total.failures.is_empty(), "{} mismatches:\n{}", total.failures.len(), shown.join("\n"));
 }
 
 /// Parses one bound of a Gymnasium `Box` repr: `[ -1. 2.5 inf]` or a scalar `-2.0`.

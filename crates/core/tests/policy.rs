@@ -93,7 +93,7 @@ fn act_records_log_probs_that_the_tensor_path_agrees_with() {
         let mut out = ActBatch::default();
         p.act(&obs, &mut rng, false, &mut out).unwrap();
         assert_eq!(out.log_probs.len(), b);
-        assert_eq!(out.values.len(), b);
+        assert_eq!(out.head.len(), b * spec.head_dim());
         let head =
             p.forward(&Tensor::from_vec(obs.clone(), (b, spec.obs_dim), &Device::Cpu).unwrap()).unwrap().head;
         let actions = if spec.action_space.is_continuous() {
@@ -393,11 +393,10 @@ fn acting_step_by_step_is_the_learners_unroll() {
         let mut act = ActBatch::default();
         let mut rng = herd_core::HerdRng::seed_from_u64(1);
         let mut starts = vec![false; steps * b];
-        let (mut heads, mut vals) = (Vec::new(), Vec::new());
+        let mut heads = Vec::new();
         for s in 0..steps {
             p.act(&raw[s * b * 3..(s + 1) * b * 3], &mut rng, false, &mut act).unwrap();
             heads.extend_from_slice(&act.head);
-            vals.extend_from_slice(&act.values);
             // Environment 1 ends its episode after step 2, environment 2 after step 4.
             let ended: Vec<bool> = (0..b).map(|j| (j == 1 && s == 2) || (j == 2 && s == 4)).collect();
             act.end_episodes(&ended, &vec![false; b]);
@@ -411,7 +410,6 @@ fn acting_step_by_step_is_the_learners_unroll() {
         let out = p.forward_sequence(&obs, &CoreState::zeros(b, 4), &starts).unwrap();
         let close = |a: &[f32], b: &[f64]| a.iter().zip(b).all(|(&x, &y)| (x as f64 - y).abs() < 1e-6);
         assert!(close(&heads, &values(&out.head)), "heads differ");
-        assert!(close(&vals, &values(&out.value)), "values differ");
         // Without the resets the later steps differ: the state is what carries the history.
         let out = p.forward_sequence(&obs, &CoreState::zeros(b, 4), &vec![false; steps * b]).unwrap();
         assert!(!close(&heads, &values(&out.head)));
@@ -629,7 +627,7 @@ fn conv_policy_files_round_trip_and_refuse_another_torso() {
     let (mut a, mut b) = (ActBatch::default(), ActBatch::default());
     p.act(&obs, &mut rand::rngs::StdRng::seed_from_u64(1), false, &mut a).unwrap();
     back.act(&obs, &mut rand::rngs::StdRng::seed_from_u64(1), false, &mut b).unwrap();
-    assert_eq!((a.head, a.values), (b.head, b.values));
+    assert_eq!((a.head, a.log_probs), (b.head, b.log_probs));
     let mut mlp = ActorCritic::new(PolicySpec { conv: None, ..spec.clone() }, 2).unwrap();
     let err = mlp.load_weights(&bytes, "cnn.safetensors").unwrap_err().to_string();
     assert!(err.contains("cnn.safetensors") && err.contains("Minatar"), "{err}");

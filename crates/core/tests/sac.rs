@@ -327,7 +327,7 @@ fn act_matches_the_reference_with_the_same_noise_and_reuses_buffers() {
     assert_eq!(out.continuous.len(), 6);
     assert_eq!(out.log_probs.len(), 3);
     assert_eq!(out.head.len(), 6);
-    assert!(out.values.is_empty() && out.discrete.is_empty());
+    assert!(out.discrete.is_empty());
     for i in 0..3 {
         // ε is drawn row by row, component by component.
         let eps: Vec<f64> = (0..2).map(|_| replay.sample(StandardNormal)).collect();

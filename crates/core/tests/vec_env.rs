@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use herd_core::env::vec_env::{Actions, VecEnv};
-use herd_core::env::{Action, Env, make};
+use herd_core::env::{Action, Env, LANES, make};
 use rand::{Rng, SeedableRng};
 
 fn random_actions(rng: &mut impl Rng, n: usize, k: i64) -> Vec<i64> {
@@ -82,6 +82,73 @@ fn each_env_matches_a_single_env_with_its_seed() {
         assert_eq!(v.obs(), obs.concat().as_slice());
     }
     assert!(episodes > 10, "random CartPole episodes end within 600 steps");
+}
+
+#[test]
+fn vectorised_cartpole_steps_exactly_as_single_environments() {
+    // CartPole's VecEnv steps groups of LANES environments in one vectorised kernel and the
+    // remainder one by one; every environment's float64 state and observation must be those
+    // of the same environment stepped alone through `step_into` (glibc's sin/cos), through
+    // thousands of steps, resets and truncations. 133 environments: whole groups of LANES
+    // and a remainder, and on two threads two chunks of 67 (VecEnv splits N ≥ 128), each
+    // with its own groups and remainder.
+    for id in ["CartPole-v1", "CartPoleNoVel-v1"] {
+        for threads in [1, 2] {
+            let n = 133;
+            assert!(n % LANES != 0 && n.div_ceil(2) % LANES != 0);
+            let mut v = VecEnv::make(id, n, 5, threads).unwrap();
+            let mut singles: Vec<_> = (0..n).map(|_| make(id, 0).unwrap()).collect();
+            for (i, e) in singles.iter_mut().enumerate() {
+                e.reset(Some(5 + i as u64));
+            }
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(9);
+            let mut episodes = 0;
+            for step in 0..3000 {
+                // Mostly a balancing policy so that episodes also reach the time limit.
+                let a: Vec<i64> = (0..n)
+                    .map(|i| {
+                        let theta_dot = singles[i].state()[3];
+                        if rng.random_bool(0.3) { rng.random_range(0..2) } else { i64::from(theta_dot > 0.0) }
+                    })
+                    .collect();
+                v.step(Actions::Discrete(&a)).unwrap();
+                for (i, e) in singles.iter_mut().enumerate() {
+                    let (mut o, out) = e.step(Action::Discrete(a[i])).unwrap();
+                    if out.terminated || out.truncated {
+                        assert_eq!(v.final_obs(i).unwrap(), o.as_slice(), "{id} env {i} final obs");
+                        o = e.reset(None);
+                        episodes += 1;
+                    }
+                    let bits = |s: Vec<f64>| s.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(v.env(i).state()), bits(e.state()), "{id} env {i} step {step}");
+                    assert_eq!(&v.obs()[i * o.len()..(i + 1) * o.len()], o.as_slice(), "{id} env {i} obs");
+                }
+            }
+            assert!(episodes > 100, "{id}: {episodes} episodes");
+        }
+    }
+}
+
+#[test]
+fn cartpole_has_a_vectorised_kernel_where_the_cpu_has_fma() {
+    // Guards the fast path itself: the test above passes through `step_into` too.
+    let mut envs: Vec<_> = (0..LANES as u64).map(|s| make("CartPole-v1", s).unwrap()).collect();
+    let mut obs = vec![0.0f32; LANES * 4];
+    fn refs(envs: &mut [herd_core::env::GymEnv]) -> [&mut herd_core::env::GymEnv; LANES] {
+        envs.iter_mut().collect::<Vec<_>>().try_into().unwrap()
+    }
+    let got = Env::step_lanes(refs(&mut envs), [Action::Discrete(0); LANES], &mut obs);
+    #[cfg(target_arch = "x86_64")]
+    {
+        let fma = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+        assert_eq!(got.is_some(), fma);
+    }
+    #[cfg(target_arch = "aarch64")]
+    assert!(got.is_some());
+    // An action step_into would refuse is declined, and nothing moves.
+    let before: Vec<_> = envs.iter().map(|e| e.state()).collect();
+    assert!(Env::step_lanes(refs(&mut envs), [Action::Discrete(2); LANES], &mut obs).is_none());
+    assert_eq!(envs.iter().map(|e| e.state()).collect::<Vec<_>>(), before);
 }
 
 #[test]

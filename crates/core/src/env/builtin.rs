@@ -8,7 +8,8 @@ use super::minatar::MinAtar;
 use super::no_velocity::NoVelocity;
 use super::seeding::{EnvRng, Seeding};
 use super::{
-    Acrobot, Action, CartPole, Env, MountainCar, MountainCarContinuous, Pendulum, StepOutcome, TimeLimit,
+    Acrobot, Action, CartPole, Env, LANES, MountainCar, MountainCarContinuous, Pendulum, StepOutcome,
+    TimeLimit,
 };
 use crate::{HerdError, Result, Space};
 
@@ -143,6 +144,15 @@ impl ClassicEnv {
     }
 }
 
+/// Every element, where none is `None`.
+#[inline(always)]
+fn all_some<T, const L: usize>(xs: [Option<T>; L]) -> Option<[T; L]> {
+    if xs.iter().any(Option::is_none) {
+        return None;
+    }
+    Some(xs.map(|x| x.unwrap_or_else(|| unreachable!("checked above"))))
+}
+
 impl Env for ClassicEnv {
     fn id(&self) -> &'static str {
         delegate!(self, e => e.id())
@@ -165,6 +175,27 @@ impl Env for ClassicEnv {
     #[inline]
     fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome> {
         delegate!(self, e => e.step_into(action, obs))
+    }
+    /// CartPole's kernel where all `LANES` environments are CartPole-v1 (or all
+    /// CartPoleNoVel-v1); no kernel for the others.
+    #[inline]
+    fn step_lanes(
+        envs: [&mut Self; LANES],
+        actions: [Action<'_>; LANES],
+        obs: &mut [f32],
+    ) -> Option<[StepOutcome; LANES]> {
+        let mut envs = envs;
+        if let Some(carts) = all_some(envs.each_mut().map(|e| match e {
+            ClassicEnv::CartPole(c) => Some(c),
+            _ => None,
+        })) {
+            return CartPole::step_lanes(carts, actions, obs);
+        }
+        let masked = all_some(envs.each_mut().map(|e| match e {
+            ClassicEnv::CartPoleNoVel(c) => Some(c),
+            _ => None,
+        }))?;
+        NoVelocity::step_lanes(masked, actions, obs)
     }
     fn observe_into(&self, obs: &mut [f32]) {
         delegate!(self, e => e.observe_into(obs))

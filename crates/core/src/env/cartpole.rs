@@ -19,8 +19,9 @@
 //! reordered expression drifts visibly (the reference README measured 0.34 after 500 steps).
 
 use crate::env::seeding::{EnvRng, Seeding};
+use crate::env::simd::Real;
 
-use super::{Action, Env, StepOutcome, check_state_len, discrete_action};
+use super::{Action, Env, LANES, StepOutcome, check_state_len, discrete_action};
 use crate::{Result, Space};
 
 const ID: &str = "CartPole-v1";
@@ -72,6 +73,160 @@ impl CartPole {
     }
 }
 
+impl CartPole {
+    /// Applies Gymnasium's termination and reward rules to the state just stepped into.
+    #[inline(always)]
+    fn settle(&mut self) -> StepOutcome {
+        let [x, _, theta, _] = self.state;
+
+        // Gymnasium's four comparisons, kept as they are: a NaN state does not terminate,
+        // where `!(-b..=b).contains(&x)` would say it does. (`lanes` makes the same four.)
+        #[allow(clippy::manual_range_contains)]
+        let terminated = x < -X_THRESHOLD
+            || x > X_THRESHOLD
+            || theta < -THETA_THRESHOLD_RADIANS
+            || theta > THETA_THRESHOLD_RADIANS;
+        self.reward(terminated)
+    }
+
+    /// The step's outcome given whether its new state is terminal.
+    #[inline(always)]
+    fn reward(&mut self, terminated: bool) -> StepOutcome {
+        // Gymnasium rewards the terminating step, and no step after it while the state stays
+        // out of bounds; a state that comes back within bounds is rewarded again.
+        let reward = if !terminated {
+            1.0
+        } else if let Some(steps) = self.steps_beyond_terminated.as_mut() {
+            *steps = steps.saturating_add(1);
+            0.0
+        } else {
+            self.steps_beyond_terminated = Some(0);
+            1.0
+        };
+        StepOutcome { reward, terminated, truncated: false }
+    }
+}
+
+/// The force of action 0 (push left) or 1 (push right).
+#[inline(always)]
+fn force_of(action: usize) -> f64 {
+    if action == 1 { FORCE_MAG } else { -FORCE_MAG }
+}
+
+/// One step of the dynamics from `[x, ẋ, θ, θ̇]`, given `sin θ` and `cos θ`, for one
+/// environment (`f64`) or for lanes of them ([`Real`]): one expression, rounded the same way.
+#[inline(always)]
+fn next_state<R: Real>(state: [R; 4], force: R, sintheta: R, costheta: R) -> [R; 4] {
+    let c = R::splat;
+    let [x, x_dot, theta, theta_dot] = state;
+    let temp = (force + c(POLEMASS_LENGTH) * (theta_dot * theta_dot) * sintheta) / c(TOTAL_MASS);
+    let thetaacc = (c(GRAVITY) * sintheta - costheta * temp)
+        / (c(LENGTH) * (c(4.0 / 3.0) - c(MASSPOLE) * (costheta * costheta) / c(TOTAL_MASS)));
+    let xacc = temp - c(POLEMASS_LENGTH) * thetaacc * costheta / c(TOTAL_MASS);
+    // Explicit Euler: positions advance with the velocities of the previous state.
+    let tau = c(TAU);
+    [x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot, theta_dot + tau * thetaacc]
+}
+
+/// The vectorised form of [`next_state`], compiled for the CPU's vector instructions.
+mod lanes {
+    use super::{CartPole, LANES};
+
+    /// Steps every lane's state with [`super::next_state`] and writes its observation (row
+    /// `k` of `obs` for lane `k`); returns the lanes whose new state is terminal (bit `k`, the
+    /// comparisons of [`CartPole::settle`]), or `None`, with nothing changed, where this CPU
+    /// has no kernel (AVX2 and FMA on x86-64: the certified `sin`/`cos` need the FMA).
+    #[inline]
+    pub(super) fn step(
+        envs: &mut [&mut CartPole; LANES],
+        force: &[f64; LANES],
+        obs: &mut [f32; 4 * LANES],
+    ) -> Option<u32> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has the features the function is compiled for.
+                return Some(unsafe { avx2::step(envs, force, obs) });
+            }
+            None
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (envs, force, obs);
+            None
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    mod avx2 {
+        use super::super::{CartPole, THETA_THRESHOLD_RADIANS, X_THRESHOLD, next_state};
+        use super::LANES;
+        use crate::env::simd::Real;
+        use crate::env::simd::x86::F64x4;
+        use crate::env::trig::{fix_uncertified, sin_cos_x4};
+
+        /// AVX2 registers per call.
+        const G: usize = LANES / 4;
+        const _: () = assert!(LANES % 4 == 0, "whole AVX2 registers of float64 lanes");
+
+        /// Struct-of-arrays across the lanes: the states are loaded one register per
+        /// environment and transposed, so each expression is one vector instruction per four
+        /// environments, the registers' chains independent of each other; the new states and
+        /// observations are transposed back and stored one register per environment. (No
+        /// closures here: they would not be compiled with this function's features.)
+        #[target_feature(enable = "avx2,fma")]
+        pub(super) fn step(
+            envs: &mut [&mut CartPole; LANES],
+            force: &[f64; LANES],
+            obs: &mut [f32; 4 * LANES],
+        ) -> u32 {
+            let zero = F64x4::splat(0.0);
+            let mut fields = [[zero; 4]; G];
+            let mut sin = [zero; G];
+            let mut cos = [zero; G];
+            let mut certified = [(0u32, 0u32); G];
+            for g in 0..G {
+                let e = &envs[4 * g..4 * g + 4];
+                fields[g] = F64x4::transpose([
+                    F64x4::load(&e[0].state),
+                    F64x4::load(&e[1].state),
+                    F64x4::load(&e[2].state),
+                    F64x4::load(&e[3].state),
+                ]);
+                (sin[g], cos[g], certified[g]) = sin_cos_x4(fields[g][2]);
+            }
+            for g in 0..G {
+                if certified[g] != (0b1111, 0b1111) {
+                    (sin[g], cos[g]) = fix_uncertified(fields[g][2], sin[g], cos[g], certified[g]);
+                }
+            }
+            let mut terminated = 0;
+            let (x_max, theta_max) = (F64x4::splat(X_THRESHOLD), F64x4::splat(THETA_THRESHOLD_RADIANS));
+            for g in 0..G {
+                let mut f = [0.0; 4];
+                f.copy_from_slice(&force[4 * g..4 * g + 4]);
+                let new = next_state(fields[g], F64x4::load(&f), sin[g], cos[g]);
+                // x < −X || x > X || θ < −T || θ > T, lane-wise (false for NaN, as there).
+                let (x, theta) = (new[0], new[2]);
+                let out = x.lt_mask(-x_max)
+                    | x_max.lt_mask(x)
+                    | theta.lt_mask(-theta_max)
+                    | theta_max.lt_mask(theta);
+                terminated |= out << (4 * g);
+                let rows = F64x4::transpose(new);
+                for (k, row) in rows.into_iter().enumerate() {
+                    let i = 4 * g + k;
+                    row.store(&mut envs[i].state);
+                    let mut o = [0.0f32; 4];
+                    row.store_f32(&mut o);
+                    obs[4 * i..4 * i + 4].copy_from_slice(&o);
+                }
+            }
+            terminated
+        }
+    }
+}
+
 impl Env for CartPole {
     fn id(&self) -> &'static str {
         ID
@@ -105,44 +260,38 @@ impl Env for CartPole {
     }
 
     fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome> {
-        let action = discrete_action(ID, action, 2)?;
-        let [x, x_dot, theta, theta_dot] = self.state;
-        let force = if action == 1 { FORCE_MAG } else { -FORCE_MAG };
-        let costheta = theta.cos();
-        let sintheta = theta.sin();
-
-        let temp = (force + POLEMASS_LENGTH * (theta_dot * theta_dot) * sintheta) / TOTAL_MASS;
-        let thetaacc = (GRAVITY * sintheta - costheta * temp)
-            / (LENGTH * (4.0 / 3.0 - MASSPOLE * (costheta * costheta) / TOTAL_MASS));
-        let xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS;
-
-        // Explicit Euler: positions advance with the velocities of the previous state.
-        self.state =
-            [x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc];
-        let [x, _, theta, _] = self.state;
-
-        // Gymnasium's four comparisons, kept as they are: a NaN state does not terminate,
-        // where `!(-b..=b).contains(&x)` would say it does.
-        #[allow(clippy::manual_range_contains)]
-        let terminated = x < -X_THRESHOLD
-            || x > X_THRESHOLD
-            || theta < -THETA_THRESHOLD_RADIANS
-            || theta > THETA_THRESHOLD_RADIANS;
-
-        // Gymnasium rewards the terminating step, and no step after it while the state stays
-        // out of bounds; a state that comes back within bounds is rewarded again.
-        let reward = if !terminated {
-            1.0
-        } else if let Some(steps) = self.steps_beyond_terminated.as_mut() {
-            *steps = steps.saturating_add(1);
-            0.0
-        } else {
-            self.steps_beyond_terminated = Some(0);
-            1.0
-        };
-
+        let force = force_of(discrete_action(ID, action, 2)?);
+        let theta = self.state[2];
+        self.state = next_state(self.state, force, theta.sin(), theta.cos());
+        let outcome = self.settle();
         self.observe_into(obs);
-        Ok(StepOutcome { reward, terminated, truncated: false })
+        Ok(outcome)
+    }
+
+    /// `LANES` cart-poles in one vectorised kernel (AVX2 + FMA on x86-64, NEON on aarch64):
+    /// the same expressions, lane by lane, and `sin`/`cos` from [`super::trig`], which are
+    /// the libm's to the bit, so every lane is exactly what `step_into` gives.
+    fn step_lanes(
+        envs: [&mut Self; LANES],
+        actions: [Action<'_>; LANES],
+        obs: &mut [f32],
+    ) -> Option<[StepOutcome; LANES]> {
+        let mut force = [0.0; LANES];
+        for (f, a) in force.iter_mut().zip(actions) {
+            *f = match a {
+                Action::Discrete(a @ (0 | 1)) => force_of(a as usize),
+                _ => return None,
+            };
+        }
+        let mut envs = envs;
+        let obs: &mut [f32; 4 * LANES] = obs.try_into().ok()?;
+        let terminated = lanes::step(&mut envs, &force, obs)?;
+        let mut k = 0;
+        Some(envs.map(|env| {
+            let outcome = env.reward(terminated & (1 << k) != 0);
+            k += 1;
+            outcome
+        }))
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -24,7 +24,9 @@ pub mod no_velocity;
 mod pendulum;
 mod registry;
 pub mod seeding;
+mod simd;
 mod time_limit;
+mod trig;
 pub mod vec_env;
 mod vector;
 
@@ -43,6 +45,11 @@ pub use vector::VectorEnv;
 
 use crate::observations::ObsDType;
 use crate::{Result, Space};
+
+/// How many environments [`Env::step_lanes`] steps at once: four AVX2 registers of four
+/// float64 lanes, whose independent dependency chains (CartPole's are three divisions long)
+/// the CPU overlaps.
+pub const LANES: usize = 16;
 
 /// One action, borrowed: an index for `Discrete` spaces, a slice of floats for `Box` spaces.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -98,6 +105,26 @@ pub trait Env: Send {
     /// Overwrites the physics state (Gymnasium's `env.unwrapped.state = …`); it does not reset
     /// the episode's step count.
     fn set_state(&mut self, state: &[f64]) -> Result<()>;
+
+    /// Steps [`LANES`] environments of this type together in one vectorised kernel, where
+    /// the type has one, writing their observations into `obs` (`LANES` rows of
+    /// [`Env::obs_dim`]): each lane's state, observation and outcome must be bit for bit what
+    /// [`Env::step_into`] gives it. `None`, with nothing changed, where the type has no
+    /// kernel, the CPU lacks its instructions, or an action is one `step_into` would refuse;
+    /// the caller then steps the environments one by one. [`crate::VecEnv`] calls it for each
+    /// group of `LANES` environments; the default has no kernel.
+    #[inline(always)]
+    fn step_lanes(
+        envs: [&mut Self; LANES],
+        actions: [Action<'_>; LANES],
+        obs: &mut [f32],
+    ) -> Option<[StepOutcome; LANES]>
+    where
+        Self: Sized,
+    {
+        let _ = (envs, actions, obs);
+        None
+    }
 
     /// Allocating convenience over [`Env::reset_into`].
     fn reset(&mut self, seed: Option<u64>) -> Vec<f32> {

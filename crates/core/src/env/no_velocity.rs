@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Action, CartPole, Env, Pendulum, StepOutcome};
+use super::{Action, CartPole, Env, LANES, Pendulum, StepOutcome};
 use crate::{Result, Space};
 
 /// The widest unmasked observation among the wrapped environments.
@@ -71,6 +71,11 @@ impl<E: Env> NoVelocity<E> {
     }
 }
 
+/// The masked observation's length (every lane's is the same).
+fn self_obs_dim<E: Env>(envs: &[&mut NoVelocity<E>; LANES]) -> usize {
+    envs[0].kind.keep().len()
+}
+
 impl<E: Env> Env for NoVelocity<E> {
     fn id(&self) -> &'static str {
         self.kind.id()
@@ -103,6 +108,23 @@ impl<E: Env> Env for NoVelocity<E> {
         let out = self.inner.step_into(action, &mut full[..self.inner.obs_dim()])?;
         self.mask(&full, obs);
         Ok(out)
+    }
+    #[inline]
+    fn step_lanes(
+        envs: [&mut Self; LANES],
+        actions: [Action<'_>; LANES],
+        obs: &mut [f32],
+    ) -> Option<[StepOutcome; LANES]> {
+        let mut envs = envs;
+        let full_dim = envs[0].inner.obs_dim();
+        let mut full = [0.0f32; LANES * MAX_FULL_OBS];
+        let full = &mut full[..LANES * full_dim];
+        let outcomes = E::step_lanes(envs.each_mut().map(|e| &mut e.inner), actions, full)?;
+        let d = self_obs_dim(&envs);
+        for ((env, row), full) in envs.iter().zip(obs.chunks_exact_mut(d)).zip(full.chunks_exact(full_dim)) {
+            env.mask(full, row);
+        }
+        Some(outcomes)
     }
     fn observe_into(&self, obs: &mut [f32]) {
         let mut full = [0.0f32; MAX_FULL_OBS];

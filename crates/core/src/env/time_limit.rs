@@ -1,6 +1,6 @@
 //! Gymnasium's `TimeLimit` wrapper: truncation after a fixed number of steps.
 
-use super::{Action, Env, StepOutcome};
+use super::{Action, Env, LANES, StepOutcome};
 use crate::{Result, Space};
 
 /// Wraps an environment so that the step that reaches `max_episode_steps` reports
@@ -72,6 +72,22 @@ impl<E: Env> Env for TimeLimit<E> {
             outcome.truncated = true;
         }
         Ok(outcome)
+    }
+    #[inline]
+    fn step_lanes(
+        envs: [&mut Self; LANES],
+        actions: [Action<'_>; LANES],
+        obs: &mut [f32],
+    ) -> Option<[StepOutcome; LANES]> {
+        let mut envs = envs;
+        let mut outcomes = E::step_lanes(envs.each_mut().map(|e| &mut e.inner), actions, obs)?;
+        for (env, outcome) in envs.iter_mut().zip(&mut outcomes) {
+            env.elapsed = env.elapsed.saturating_add(1);
+            if env.max_episode_steps.is_some_and(|limit| env.elapsed >= limit) {
+                outcome.truncated = true;
+            }
+        }
+        Some(outcomes)
     }
     fn observe_into(&self, obs: &mut [f32]) {
         self.inner.observe_into(obs)

@@ -21,7 +21,7 @@
 //! returns, the current observations), so a deterministic run can resume exactly.
 
 use crate::env::fork_join::ForkJoin;
-use crate::env::{Action, Env, GymEnv, Seeding, make_seeded};
+use crate::env::{Action, Env, GymEnv, LANES, Seeding, make_seeded};
 use crate::{HerdError, Result, Space};
 
 /// Fewer environments than this per thread are all stepped on the calling thread: below it,
@@ -502,7 +502,9 @@ fn slice_actions(actions: Actions<'_>, start: usize, act_dim: usize) -> Actions<
 }
 
 /// Steps the environments of one chunk (actions may be longer than the chunk; the extra tail
-/// belongs to later chunks). `next_step`: [`AutoReset::NextStep`].
+/// belongs to later chunks). `next_step`: [`AutoReset::NextStep`]. Groups of [`LANES`]
+/// environments go through [`Env::step_lanes`] where the type has a kernel; the rest, and any
+/// group it declines, one by one through [`Env::step_into`]: the same results either way.
 #[inline]
 fn step_chunk<E: Env>(
     c: Chunk<'_, E>,
@@ -511,42 +513,55 @@ fn step_chunk<E: Env>(
     act_dim: usize,
     next_step: bool,
 ) -> Result<()> {
-    let rows = c
-        .slots
-        .iter_mut()
-        .zip(c.obs.chunks_exact_mut(d))
-        .zip(c.final_obs.chunks_exact_mut(d))
-        .zip(c.rewards.iter_mut())
-        .zip(c.terminated.iter_mut().zip(c.truncated.iter_mut()));
-    for (i, ((((slot, obs), final_obs), reward), (term, trunc))) in rows.enumerate() {
-        if slot.pending_reset {
-            slot.pending_reset = false;
-            slot.env.reset_into(None, obs);
-            (*reward, *term, *trunc) = (0.0, false, false);
-            continue;
-        }
-        let action = match actions {
-            Actions::Discrete(a) => Action::Discrete(a[i]),
-            Actions::Continuous(a) => Action::Continuous(&a[i * act_dim..(i + 1) * act_dim]),
+    let n = c.slots.len();
+    let action = |i: usize| match actions {
+        Actions::Discrete(a) => Action::Discrete(a[i]),
+        Actions::Continuous(a) => Action::Continuous(&a[i * act_dim..(i + 1) * act_dim]),
+    };
+    let mut start = 0;
+    while start < n {
+        let end = (start + LANES).min(n);
+        let group = &mut c.slots[start..end];
+        let lanes = match <&mut [Slot<E>; LANES]>::try_from(&mut *group) {
+            Ok(group) if !group.iter().any(|s| s.pending_reset) => E::step_lanes(
+                group.each_mut().map(|s| &mut s.env),
+                std::array::from_fn(|k| action(start + k)),
+                &mut c.obs[start * d..end * d],
+            ),
+            _ => None,
         };
-        let out = slot.env.step_into(action, obs)?;
-        *reward = out.reward as f32;
-        *term = out.terminated;
-        *trunc = out.truncated;
-        slot.ep_return += out.reward;
-        slot.ep_len += 1;
-        if out.terminated || out.truncated {
-            final_obs.copy_from_slice(obs);
-            slot.last_return = slot.ep_return;
-            slot.last_len = slot.ep_len;
-            slot.ep_return = 0.0;
-            slot.ep_len = 0;
-            if next_step {
-                slot.pending_reset = true;
-            } else {
-                slot.env.reset_into(None, obs);
+        for (k, slot) in group.iter_mut().enumerate() {
+            let i = start + k;
+            let obs = &mut c.obs[i * d..(i + 1) * d];
+            let out = match &lanes {
+                Some(outcomes) => outcomes[k],
+                None if slot.pending_reset => {
+                    slot.pending_reset = false;
+                    slot.env.reset_into(None, obs);
+                    (c.rewards[i], c.terminated[i], c.truncated[i]) = (0.0, false, false);
+                    continue;
+                }
+                None => slot.env.step_into(action(i), obs)?,
+            };
+            c.rewards[i] = out.reward as f32;
+            c.terminated[i] = out.terminated;
+            c.truncated[i] = out.truncated;
+            slot.ep_return += out.reward;
+            slot.ep_len += 1;
+            if out.terminated || out.truncated {
+                c.final_obs[i * d..(i + 1) * d].copy_from_slice(obs);
+                slot.last_return = slot.ep_return;
+                slot.last_len = slot.ep_len;
+                slot.ep_return = 0.0;
+                slot.ep_len = 0;
+                if next_step {
+                    slot.pending_reset = true;
+                } else {
+                    slot.env.reset_into(None, obs);
+                }
             }
         }
+        start = end;
     }
     Ok(())
 }

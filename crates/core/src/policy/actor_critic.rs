@@ -130,8 +130,6 @@ pub struct ActBatch {
     pub continuous: Vec<f32>,
     /// `[B]` log-probabilities of the chosen actions under the policy that chose them.
     pub log_probs: Vec<f32>,
-    /// `[B]` value estimates.
-    pub values: Vec<f32>,
     /// `[B × head_dim]` raw policy-head outputs (logits or means).
     pub head: Vec<f32>,
     /// A recurrent policy's state for these B environments, carried from call to call
@@ -437,21 +435,26 @@ impl ActorCritic {
         Ok(v.forward(&h2)?.squeeze(1)?)
     }
 
-    /// One step of the policy for `input` `[B, obs_dim]`: feed-forward, or the core advanced
-    /// from `core` (created as zeros when missing or of another batch size).
-    fn step_forward(&self, input: &Tensor, core: &mut Option<CoreState>) -> Result<PolicyOutput> {
-        let Body::Recurrent { torso, core: cell, pi, v } = &self.body else {
-            return self.forward(input);
-        };
-        let b = input.dim(0)?;
-        let hd = cell.hidden();
-        let state = match core {
-            Some(s) if s.b == b && s.hidden == hd => s,
-            _ => core.insert(CoreState::zeros(b, hd)),
-        };
-        let x = torso_features(torso.as_ref(), &self.encode(input)?)?;
-        let h = cell.step_state(&x, state)?;
-        Ok(PolicyOutput { head: pi.forward(&h)?, value: v.forward(&h)?.squeeze(1)? })
+    /// The policy head's output for `input` `[B, obs_dim]`, one step: feed-forward, or the
+    /// core advanced from `core` (created as zeros when missing or of another batch size).
+    /// The value head is not evaluated: acting needs none (the learner computes its own
+    /// values), and for a separate critic it would double the work.
+    fn step_head(&self, input: &Tensor, core: &mut Option<CoreState>) -> Result<Tensor> {
+        match &self.body {
+            Body::Separate { actor, .. } => Ok(actor.forward(&self.encode(input)?)?),
+            Body::Shared { torso, pi, .. } => Ok(pi.forward(&torso.forward(&self.encode(input)?)?)?),
+            Body::Recurrent { torso, core: cell, pi, .. } => {
+                let b = input.dim(0)?;
+                let hd = cell.hidden();
+                let state = match core {
+                    Some(s) if s.b == b && s.hidden == hd => s,
+                    _ => core.insert(CoreState::zeros(b, hd)),
+                };
+                let x = torso_features(torso.as_ref(), &self.encode(input)?)?;
+                let h = cell.step_state(&x, state)?;
+                Ok(pi.forward(&h)?)
+            }
+        }
     }
 
     /// `log π(a|s)` `[B]` of `actions` (`[B]` indices or `[B, d]` floats) given a head output.
@@ -472,7 +475,7 @@ impl ActorCritic {
 
     /// Chooses actions for a row-major `[B × obs_dim]` batch of raw observations with one
     /// batched forward pass: samples (or takes the mode, with `deterministic`) and records
-    /// log-probabilities, values and head outputs in `out`. A recurrent policy advances
+    /// log-probabilities and head outputs in `out` (no values: see [`Self::step_head`]). A recurrent policy advances
     /// `out.core` by one step.
     pub fn act<R: Rng + ?Sized>(
         &self,
@@ -498,12 +501,10 @@ impl ActorCritic {
             }
             None => Tensor::from_slice(obs, (b, d), &Device::Cpu)?,
         };
-        let PolicyOutput { head, value } = self.step_forward(&input, &mut out.core)?;
+        let head = self.step_head(&input, &mut out.core)?;
         let k = self.spec.head_dim();
         out.head.clear();
         with_f32_slice(&head, |h| out.head.extend_from_slice(h))?;
-        out.values.clear();
-        with_f32_slice(&value, |v| out.values.extend_from_slice(v))?;
         out.log_probs.clear();
         match &self.log_std {
             None => {

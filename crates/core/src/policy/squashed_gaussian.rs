@@ -267,8 +267,7 @@ impl SquashedGaussianActor {
     /// forward pass, drawing ε from `rng` (or taking ε = 0, the action tanh(μ)·scale + bias,
     /// with `deterministic`). Fills `out.continuous` (`[B × A]`, environment scale, inside the
     /// box), `out.log_probs` (`[B]`, log π of those actions; with `deterministic`, of the mode's
-    /// pre-squash value u = μ) and `out.head` (`[B × A]`, the means); clears `out.discrete` and
-    /// `out.values` (SAC's actor has no value head). The buffers are reused.
+    /// pre-squash value u = μ) and `out.head` (`[B × A]`, the means); clears `out.discrete`. The buffers are reused.
     ///
     /// The per-element maths runs in f64 on the CPU, so it agrees with [`Self::sample`] (f32
     /// tensors) to f32 rounding, not bit for bit.
@@ -314,7 +313,6 @@ impl SquashedGaussianActor {
         let SquashedGaussianOutput { mean, log_std } =
             self.forward(&Tensor::from_slice(obs, (b, d), &Device::Cpu)?)?;
         out.discrete.clear();
-        out.values.clear();
         out.head.clear();
         with_f32_slice(&mean, |m| out.head.extend_from_slice(m))?;
         out.continuous.resize(b * a, 0.0);
