@@ -49,8 +49,21 @@ pub fn gaussian_entropy(log_std: &Tensor, batch: usize) -> Result<Tensor> {
 /// Samples one categorical action from a row of logits; returns `(action, log π(action))`.
 /// With `deterministic`, the arg-max instead.
 pub fn sample_categorical<R: Rng + ?Sized>(logits: &[f32], rng: &mut R, deterministic: bool) -> (usize, f32) {
+    /// Rows up to this many categories keep their weights on the stack (computed once);
+    /// wider ones recompute them in the sampling pass.
+    const STACK: usize = 32;
     let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let sum: f32 = logits.iter().map(|&l| (l - max).exp()).sum();
+    let mut weights = [0.0f32; STACK];
+    let small = logits.len() <= STACK;
+    let sum: f32 = if small {
+        let w = &mut weights[..logits.len()];
+        for (w, &l) in w.iter_mut().zip(logits) {
+            *w = (l - max).exp();
+        }
+        w.iter().sum()
+    } else {
+        logits.iter().map(|&l| (l - max).exp()).sum()
+    };
     let log_z = max + sum.ln();
     let a = if deterministic {
         logits.iter().enumerate().fold(0, |best, (i, &l)| if l > logits[best] { i } else { best })
@@ -59,7 +72,7 @@ pub fn sample_categorical<R: Rng + ?Sized>(logits: &[f32], rng: &mut R, determin
         let mut u = rng.random::<f32>() * sum;
         let mut pick = logits.len() - 1;
         for (i, &l) in logits.iter().enumerate() {
-            u -= (l - max).exp();
+            u -= if small { weights[i] } else { (l - max).exp() };
             if u <= 0.0 {
                 pick = i;
                 break;

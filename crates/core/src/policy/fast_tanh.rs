@@ -36,32 +36,35 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     const B6: f32 = 1.198_258_4e-6;
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
-    let mut p = x2 * A13 + A11;
-    p = p * x2 + A9;
-    p = p * x2 + A7;
-    p = p * x2 + A5;
-    p = p * x2 + A3;
-    p = p * x2 + A1;
+    // Horner's rule with fused multiply-adds (rounded once each, the same on every CPU: a
+    // hardware FMA where the vector paths run, libm's exact `fmaf` in the scalar fallback).
+    let mut p = x2.mul_add(A13, A11);
+    p = p.mul_add(x2, A9);
+    p = p.mul_add(x2, A7);
+    p = p.mul_add(x2, A5);
+    p = p.mul_add(x2, A3);
+    p = p.mul_add(x2, A1);
     p *= x;
-    let mut q = x2 * B6 + B4;
-    q = q * x2 + B2;
-    q = q * x2 + B0;
+    let mut q = x2.mul_add(B6, B4);
+    q = q.mul_add(x2, B2);
+    q = q.mul_add(x2, B0);
     p / q
 }
 
 /// `tanh_f32` of every element in place, in the widest vectors this CPU has (AVX-512 or
-/// AVX2, detected at run time; the release build's baseline is SSE2). The loop is the same
-/// IEEE multiplications, additions, one division and the clamp at every width — Rust never
-/// contracts them into fused multiply-adds — so every width gives bit-identical results.
+/// AVX2 with FMA, detected at run time; the release build's baseline is SSE2). The loop is
+/// the same IEEE fused multiply-adds, multiplications, one division and the clamp at every
+/// width, so every width gives bit-identical results.
 pub(crate) fn tanh_in_place(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, checked just above.
+        let fma = std::arch::is_x86_feature_detected!("fma");
+        if fma && std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F and FMA, checked just above.
             return unsafe { wide::tanh_avx512(xs) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
+        if fma && std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 and FMA, checked just above.
             return unsafe { wide::tanh_avx2(xs) };
         }
     }
@@ -102,12 +105,12 @@ fn tanh_grad_loop(y: &[f32], g: &[f32], out: &mut [f32]) {
 /// The loops above compiled for wider vector units; LLVM vectorises each at its width.
 #[cfg(target_arch = "x86_64")]
 mod wide {
-    #[target_feature(enable = "avx512f")]
+    #[target_feature(enable = "avx512f,fma")]
     pub(super) fn tanh_avx512(xs: &mut [f32]) {
         super::tanh_loop(xs)
     }
 
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     pub(super) fn tanh_avx2(xs: &mut [f32]) {
         super::tanh_loop(xs)
     }
