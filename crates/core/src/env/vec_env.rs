@@ -75,8 +75,12 @@ impl Actions<'_> {
                 if a.len() != n {
                     return Err(HerdError::ActionLength { env, expected: n, got: a.len() });
                 }
-                if let Some(&bad) = a.iter().find(|&&x| !(0..*k as i64).contains(&x)) {
-                    return Err(HerdError::ActionOutOfRange { env, action: bad, n: *k });
+                // A branch-free pass (vectorised) first; the search only where it failed.
+                let k = *k as i64;
+                if a.iter().fold(false, |bad, &x| bad | !(0..k).contains(&x))
+                    && let Some(&bad) = a.iter().find(|&&x| !(0..k).contains(&x))
+                {
+                    return Err(HerdError::ActionOutOfRange { env, action: bad, n: k as usize });
                 }
             }
             (Actions::Continuous(a), Space::Box { .. }) => {
@@ -388,10 +392,24 @@ impl<E: Env> VecEnv<E> {
             )?,
         }
         self.completed.clear();
-        for (i, ((slot, &term), &trunc)) in
-            self.slots.iter().zip(&self.terminated).zip(&self.truncated).enumerate()
+        // Eight environments' flags at a time as the bytes of one word: only the set bytes
+        // (the environments whose episode ended, a few percent) are visited.
+        const WORD: usize = 8;
+        let word = |flags: &[bool]| {
+            let mut bytes = [0u8; WORD];
+            for (b, &f) in bytes.iter_mut().zip(flags) {
+                *b = u8::from(f);
+            }
+            u64::from_le_bytes(bytes)
+        };
+        for (w, (terms, truncs)) in self.terminated.chunks(WORD).zip(self.truncated.chunks(WORD)).enumerate()
         {
-            if term || trunc {
+            let mut ended = word(terms) | word(truncs);
+            while ended != 0 {
+                let j = ended.trailing_zeros() as usize / 8;
+                ended &= !(0xff << (8 * j));
+                let i = w * WORD + j;
+                let (term, trunc, slot) = (terms[j], truncs[j], &self.slots[i]);
                 self.completed.push(EpisodeRecord {
                     env: i,
                     episode_return: slot.last_return,
@@ -530,26 +548,30 @@ fn step_chunk<E: Env>(
             ),
             _ => None,
         };
-        for (k, slot) in group.iter_mut().enumerate() {
-            let i = start + k;
-            let obs = &mut c.obs[i * d..(i + 1) * d];
+        let rows = group
+            .iter_mut()
+            .zip(c.obs[start * d..end * d].chunks_exact_mut(d))
+            .zip(c.final_obs[start * d..end * d].chunks_exact_mut(d))
+            .zip(c.rewards[start..end].iter_mut())
+            .zip(c.terminated[start..end].iter_mut().zip(c.truncated[start..end].iter_mut()));
+        for (k, ((((slot, obs), final_obs), reward), (term, trunc))) in rows.enumerate() {
             let out = match &lanes {
                 Some(outcomes) => outcomes[k],
                 None if slot.pending_reset => {
                     slot.pending_reset = false;
                     slot.env.reset_into(None, obs);
-                    (c.rewards[i], c.terminated[i], c.truncated[i]) = (0.0, false, false);
+                    (*reward, *term, *trunc) = (0.0, false, false);
                     continue;
                 }
-                None => slot.env.step_into(action(i), obs)?,
+                None => slot.env.step_into(action(start + k), obs)?,
             };
-            c.rewards[i] = out.reward as f32;
-            c.terminated[i] = out.terminated;
-            c.truncated[i] = out.truncated;
+            *reward = out.reward as f32;
+            *term = out.terminated;
+            *trunc = out.truncated;
             slot.ep_return += out.reward;
             slot.ep_len += 1;
             if out.terminated || out.truncated {
-                c.final_obs[i * d..(i + 1) * d].copy_from_slice(obs);
+                final_obs.copy_from_slice(obs);
                 slot.last_return = slot.ep_return;
                 slot.last_len = slot.ep_len;
                 slot.ep_return = 0.0;
