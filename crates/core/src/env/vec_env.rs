@@ -395,13 +395,10 @@ impl<E: Env> VecEnv<E> {
         // Eight environments' flags at a time as the bytes of one word: only the set bytes
         // (the environments whose episode ended, a few percent) are visited.
         const WORD: usize = 8;
-        let word = |flags: &[bool]| {
-            let mut bytes = [0u8; WORD];
-            for (b, &f) in bytes.iter_mut().zip(flags) {
-                *b = u8::from(f);
-            }
-            u64::from_le_bytes(bytes)
-        };
+        // Shifts and ORs of the bytes, which LLVM combines into one load (a copy into a byte
+        // array read back as a word would stall on store forwarding).
+        let word =
+            |flags: &[bool]| flags.iter().enumerate().fold(0u64, |w, (j, &f)| w | (u64::from(f) << (8 * j)));
         for (w, (terms, truncs)) in self.terminated.chunks(WORD).zip(self.truncated.chunks(WORD)).enumerate()
         {
             let mut ended = word(terms) | word(truncs);
