@@ -30,7 +30,7 @@ use std::cell::Cell;
 use std::collections::BTreeMap;
 
 use herd_core::env::{
-    Action, ClassicEnv, Env, LANES, MountainCarContinuous, Pendulum, Seeding, make, make_seeded,
+    Action, ClassicEnv, Env, LANES, MountainCarContinuous, Pendulum, Seeding, StepOutcome, make, make_seeded,
 };
 use herd_core::{HerdError, Space};
 use serde_json::Value;
@@ -145,31 +145,71 @@ impl StoredAction {
     }
 }
 
-/// Steps `env` through the case's actions and compares every step's outcome and state.
-fn replay<E: Env>(env: &mut E, case: &Value, ctx: &str) -> Deviations {
-    let actions = array(case, "actions", ctx);
-    let obs = array(case, "obs", ctx);
-    let rewards = common::f64s(field(case, "rewards", ctx));
-    let terminated = common::bools(field(case, "terminated", ctx));
-    let truncated = common::bools(field(case, "truncated", ctx));
-    let states = array(case, "states", ctx);
-    let n = actions.len();
-    assert!(n > 0, "{ctx}: a case without actions");
-    for (name, len) in [
-        ("obs", obs.len()),
-        ("rewards", rewards.len()),
-        ("terminated", terminated.len()),
-        ("truncated", truncated.len()),
-        ("states", states.len()),
-    ] {
-        assert_eq!(len, n, "{ctx}: `{name}` has {len} entries for {n} actions");
+/// A case's per-step expectations, every field as long as `actions`.
+struct Expected<'a> {
+    actions: &'a Vec<Value>,
+    obs: &'a Vec<Value>,
+    rewards: Vec<f64>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    states: &'a Vec<Value>,
+}
+
+impl<'a> Expected<'a> {
+    fn parse(case: &'a Value, ctx: &str) -> Self {
+        let e = Self {
+            actions: array(case, "actions", ctx),
+            obs: array(case, "obs", ctx),
+            rewards: common::f64s(field(case, "rewards", ctx)),
+            terminated: common::bools(field(case, "terminated", ctx)),
+            truncated: common::bools(field(case, "truncated", ctx)),
+            states: array(case, "states", ctx),
+        };
+        let n = e.actions.len();
+        assert!(n > 0, "{ctx}: a case without actions");
+        for (name, len) in [
+            ("obs", e.obs.len()),
+            ("rewards", e.rewards.len()),
+            ("terminated", e.terminated.len()),
+            ("truncated", e.truncated.len()),
+            ("states", e.states.len()),
+        ] {
+            assert_eq!(len, n, "{ctx}: `{name}` has {len} entries for {n} actions");
+        }
+        e
     }
 
+    fn action(&self, t: usize, ctx: &str) -> StoredAction {
+        StoredAction::parse(&self.actions[t], ctx)
+    }
+
+    /// Compares step `t`'s observation, outcome and state with the reference.
+    fn check(
+        &self,
+        dev: &mut Deviations,
+        ctx: &str,
+        t: usize,
+        obs: &[f32],
+        outcome: StepOutcome,
+        state: &[f64],
+    ) {
+        dev.steps += 1;
+        dev.obs(ctx, obs, &common::f64s(&self.obs[t]));
+        dev.reward(ctx, outcome.reward, self.rewards[t]);
+        dev.flag(ctx, "terminated", outcome.terminated, self.terminated[t]);
+        dev.flag(ctx, "truncated", outcome.truncated, self.truncated[t]);
+        dev.state(ctx, state, &common::f64s(&self.states[t]));
+    }
+}
+
+/// Steps `env` through the case's actions and compares every step's outcome and state.
+fn replay<E: Env>(env: &mut E, case: &Value, ctx: &str) -> Deviations {
+    let expected = Expected::parse(case, ctx);
     let mut dev = Deviations::default();
     let mut buf = vec![0.0f32; env.obs_dim()];
-    for t in 0..n {
+    for t in 0..expected.actions.len() {
         let ctx = format!("{ctx} step {t}");
-        let action = StoredAction::parse(&actions[t], &ctx);
+        let action = expected.action(t, &ctx);
         let outcome = match env.step_into(action.as_action(), &mut buf) {
             Ok(outcome) => outcome,
             Err(e) => {
@@ -177,12 +217,7 @@ fn replay<E: Env>(env: &mut E, case: &Value, ctx: &str) -> Deviations {
                 break;
             }
         };
-        dev.steps += 1;
-        dev.obs(&ctx, &buf, &common::f64s(&obs[t]));
-        dev.reward(&ctx, outcome.reward, rewards[t]);
-        dev.flag(&ctx, "terminated", outcome.terminated, terminated[t]);
-        dev.flag(&ctx, "truncated", outcome.truncated, truncated[t]);
-        dev.state(&ctx, &env.state(), &common::f64s(&states[t]));
+        expected.check(&mut dev, &ctx, t, &buf, outcome, &env.state());
     }
     dev
 }
@@ -301,29 +336,20 @@ fn every_reference_trajectory_matches_gymnasium() {
 /// kernel) along the case's actions and compares every lane with the reference, as `replay`
 /// does for `step_into`. `None` where this CPU has no kernel.
 fn replay_lanes<E: Env + Clone>(env: &E, case: &Value, ctx: &str) -> Option<Deviations> {
-    let actions = array(case, "actions", ctx);
-    let obs = array(case, "obs", ctx);
-    let rewards = common::f64s(field(case, "rewards", ctx));
-    let terminated = common::bools(field(case, "terminated", ctx));
-    let truncated = common::bools(field(case, "truncated", ctx));
-    let states = array(case, "states", ctx);
+    let expected = Expected::parse(case, ctx);
     let mut lanes: [E; LANES] = std::array::from_fn(|_| env.clone());
     let d = env.obs_dim();
     let mut rows = vec![0.0f32; LANES * d];
     let mut dev = Deviations::default();
-    for t in 0..actions.len() {
+    for t in 0..expected.actions.len() {
         let ctx = format!("{ctx} step {t} (lanes)");
-        let action = StoredAction::parse(&actions[t], &ctx);
+        let action = expected.action(t, &ctx);
         let outcomes = E::step_lanes(lanes.each_mut(), [action.as_action(); LANES], &mut rows)?;
         for (k, ((lane, outcome), row)) in lanes.iter().zip(outcomes).zip(rows.chunks_exact(d)).enumerate() {
             let ctx = format!("{ctx} lane {k}");
-            dev.steps += 1;
-            dev.obs(&ctx, row, &common::f64s(&obs[t]));
-            dev.obs(&ctx, &observe(lane), &common::f64s(&obs[t]));
-            dev.reward(&ctx, outcome.reward, rewards[t]);
-            dev.flag(&ctx, "terminated", outcome.terminated, terminated[t]);
-            dev.flag(&ctx, "truncated", outcome.truncated, truncated[t]);
-            dev.state(&ctx, &lane.state(), &common::f64s(&states[t]));
+            // The row the kernel wrote and what the environment observes afterwards.
+            dev.obs(&ctx, &observe(lane), &common::f64s(&expected.obs[t]));
+            expected.check(&mut dev, &ctx, t, row, outcome, &lane.state());
         }
     }
     Some(dev)

@@ -71,9 +71,7 @@ impl CartPole {
         }
         self.steps_beyond_terminated = None;
     }
-}
 
-impl CartPole {
     /// Applies Gymnasium's termination and reward rules to the state just stepped into.
     #[inline(always)]
     fn settle(&mut self) -> StepOutcome {
@@ -202,10 +200,10 @@ mod lanes {
             }
             let mut terminated = 0;
             let (x_max, theta_max) = (F64x4::splat(X_THRESHOLD), F64x4::splat(THETA_THRESHOLD_RADIANS));
+            let (force, _) = force.as_chunks::<4>();
+            let (obs, _) = obs.as_chunks_mut::<4>();
             for g in 0..G {
-                let mut f = [0.0; 4];
-                f.copy_from_slice(&force[4 * g..4 * g + 4]);
-                let new = next_state(fields[g], F64x4::load(&f), sin[g], cos[g]);
+                let new = next_state(fields[g], F64x4::load(&force[g]), sin[g], cos[g]);
                 // x < −X || x > X || θ < −T || θ > T, lane-wise (false for NaN, as there).
                 let (x, theta) = (new[0], new[2]);
                 let out = x.lt_mask(-x_max)
@@ -217,9 +215,7 @@ mod lanes {
                 for (k, row) in rows.into_iter().enumerate() {
                     let i = 4 * g + k;
                     row.store(&mut envs[i].state);
-                    let mut o = [0.0f32; 4];
-                    row.store_f32(&mut o);
-                    obs[4 * i..4 * i + 4].copy_from_slice(&o);
+                    row.store_f32(&mut obs[i]);
                 }
             }
             terminated
@@ -268,7 +264,7 @@ impl Env for CartPole {
         Ok(outcome)
     }
 
-    /// `LANES` cart-poles in one vectorised kernel (AVX2 + FMA on x86-64, NEON on aarch64):
+    /// `LANES` cart-poles in one vectorised kernel (AVX2 + FMA on x86-64; elsewhere `None`):
     /// the same expressions, lane by lane, and `sin`/`cos` from [`super::trig`], which are
     /// the libm's to the bit, so every lane is exactly what `step_into` gives.
     fn step_lanes(
@@ -286,12 +282,7 @@ impl Env for CartPole {
         let mut envs = envs;
         let obs: &mut [f32; 4 * LANES] = obs.try_into().ok()?;
         let terminated = lanes::step(&mut envs, &force, obs)?;
-        let mut k = 0;
-        Some(envs.map(|env| {
-            let outcome = env.reward(terminated & (1 << k) != 0);
-            k += 1;
-            outcome
-        }))
+        Some(std::array::from_fn(|k| envs[k].reward(terminated & (1 << k) != 0)))
     }
 
     fn observe_into(&self, obs: &mut [f32]) {

@@ -71,11 +71,6 @@ impl<E: Env> NoVelocity<E> {
     }
 }
 
-/// The masked observation's length (every lane's is the same).
-fn self_obs_dim<E: Env>(envs: &[&mut NoVelocity<E>; LANES]) -> usize {
-    envs[0].kind.keep().len()
-}
-
 impl<E: Env> Env for NoVelocity<E> {
     fn id(&self) -> &'static str {
         self.kind.id()
@@ -116,11 +111,11 @@ impl<E: Env> Env for NoVelocity<E> {
         obs: &mut [f32],
     ) -> Option<[StepOutcome; LANES]> {
         let mut envs = envs;
-        let full_dim = envs[0].inner.obs_dim();
+        // Every lane is the same kind of environment.
+        let (full_dim, d) = (envs[0].inner.obs_dim(), envs[0].obs_dim());
         let mut full = [0.0f32; LANES * MAX_FULL_OBS];
         let full = &mut full[..LANES * full_dim];
         let outcomes = E::step_lanes(envs.each_mut().map(|e| &mut e.inner), actions, full)?;
-        let d = self_obs_dim(&envs);
         for ((env, row), full) in envs.iter().zip(obs.chunks_exact_mut(d)).zip(full.chunks_exact(full_dim)) {
             env.mask(full, row);
         }

@@ -30,6 +30,17 @@ impl<E: Env> TimeLimit<E> {
         self.elapsed
     }
 
+    /// Counts one step of the inner environment and sets `truncated` on the step that
+    /// reaches the limit.
+    #[inline(always)]
+    fn count_step(&mut self, mut outcome: StepOutcome) -> StepOutcome {
+        self.elapsed = self.elapsed.saturating_add(1);
+        if self.max_episode_steps.is_some_and(|limit| self.elapsed >= limit) {
+            outcome.truncated = true;
+        }
+        outcome
+    }
+
     /// The wrapped environment.
     pub fn inner(&self) -> &E {
         &self.inner
@@ -66,12 +77,8 @@ impl<E: Env> Env for TimeLimit<E> {
     }
     #[inline]
     fn step_into(&mut self, action: Action<'_>, obs: &mut [f32]) -> Result<StepOutcome> {
-        let mut outcome = self.inner.step_into(action, obs)?;
-        self.elapsed = self.elapsed.saturating_add(1);
-        if self.max_episode_steps.is_some_and(|limit| self.elapsed >= limit) {
-            outcome.truncated = true;
-        }
-        Ok(outcome)
+        let outcome = self.inner.step_into(action, obs)?;
+        Ok(self.count_step(outcome))
     }
     #[inline]
     fn step_lanes(
@@ -80,14 +87,8 @@ impl<E: Env> Env for TimeLimit<E> {
         obs: &mut [f32],
     ) -> Option<[StepOutcome; LANES]> {
         let mut envs = envs;
-        let mut outcomes = E::step_lanes(envs.each_mut().map(|e| &mut e.inner), actions, obs)?;
-        for (env, outcome) in envs.iter_mut().zip(&mut outcomes) {
-            env.elapsed = env.elapsed.saturating_add(1);
-            if env.max_episode_steps.is_some_and(|limit| env.elapsed >= limit) {
-                outcome.truncated = true;
-            }
-        }
-        Some(outcomes)
+        let outcomes = E::step_lanes(envs.each_mut().map(|e| &mut e.inner), actions, obs)?;
+        Some(std::array::from_fn(|k| envs[k].count_step(outcomes[k])))
     }
     fn observe_into(&self, obs: &mut [f32]) {
         self.inner.observe_into(obs)

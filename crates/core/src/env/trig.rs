@@ -71,9 +71,9 @@ const EXPONENT: u64 = 0x7ff0_0000_0000_0000;
 const MANTISSA: u64 = 0x000f_ffff_ffff_ffff;
 
 /// Whether `r`, with exact remainder `e` of its last rounding, is certainly what the libm
-/// returns for argument `x` (see the module documentation).
-#[inline(always)]
-#[cfg_attr(not(test), allow(dead_code))]
+/// returns for argument `x` (see the module documentation): the scalar form of the vector
+/// kernel's certificate, which the tests check the kernel with.
+#[cfg(test)]
 fn certified(x: f64, r: f64, e: f64) -> bool {
     let bits = r.to_bits();
     // One ulp of r: 2^(exponent − 52), exact for the normal results of this domain.
@@ -179,7 +179,8 @@ pub(crate) fn fix_uncertified(x: F64x4, s: F64x4, c: F64x4, (ok_s, ok_c): (u32, 
     (F64x4::load(&ss), F64x4::load(&cs))
 }
 
-/// [`certified`] lane-wise: bit `k` set where lane `k` is certified. (A function rather
+/// The certificate of the module documentation, lane-wise: bit `k` set where lane `k` is
+/// certified. (A function rather
 /// than a closure: closures are not compiled with their caller's target features.)
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]

@@ -37,7 +37,8 @@ pub(crate) fn tanh_f32(x: f32) -> f32 {
     let x = x.clamp(-CLAMP, CLAMP);
     let x2 = x * x;
     // Horner's rule with fused multiply-adds (rounded once each, the same on every CPU: a
-    // hardware FMA where the vector paths run, libm's exact `fmaf` in the scalar fallback).
+    // hardware FMA where the vector paths run, libm's exact `fmaf` in the scalar fallback —
+    // so callers in hot loops compile them for FMA, see `has_avx2_fma`).
     let mut p = x2.mul_add(A13, A11);
     p = p.mul_add(x2, A9);
     p = p.mul_add(x2, A7);
@@ -63,12 +64,21 @@ pub(crate) fn tanh_in_place(xs: &mut [f32]) {
             // SAFETY: the CPU has AVX-512F and FMA, checked just above.
             return unsafe { wide::tanh_avx512(xs) };
         }
-        if fma && std::arch::is_x86_feature_detected!("avx2") {
+        if has_avx2_fma() {
             // SAFETY: the CPU has AVX2 and FMA, checked just above.
             return unsafe { wide::tanh_avx2(xs) };
         }
     }
     tanh_loop(xs)
+}
+
+/// Whether this CPU has AVX2 and FMA, for the loops that call [`tanh_f32`] element by
+/// element (the LSTM cell's): compiled for them, its fused multiply-adds are instructions,
+/// where the baseline build would call libm's `fmaf` for each.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(crate) fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// `g ⊙ (1 − y²)` into `out`, the gradient through `y = tanh(x)`, as wide as

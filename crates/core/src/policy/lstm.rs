@@ -268,21 +268,15 @@ impl CustomOp2 for LstmPointwise {
         let (g, c) = (super::fast_tanh::contiguous(g, lg)?, super::fast_tanh::contiguous(c, lc)?);
         let mut out = vec![0.0f32; 2 * b * hd];
         let (h_out, c_out) = out.split_at_mut(b * hd);
-        for r in 0..b {
-            let gr = &g[r * 4 * hd..(r + 1) * 4 * hd];
-            let (ai, rest) = gr.split_at(hd);
-            let (af, rest) = rest.split_at(hd);
-            let (ag, ao) = rest.split_at(hd);
-            let row = r * hd..(r + 1) * hd;
-            let (hr, cr, c0) = (&mut h_out[row.clone()], &mut c_out[row.clone()], &c[row]);
-            // Iterators, not indices: no bounds checks, so the loops vectorise.
-            for ((((c2, &c0), &ai), &af), &ag) in cr.iter_mut().zip(c0).zip(ai).zip(af).zip(ag) {
-                *c2 = sigmoid(af) * c0 + sigmoid(ai) * super::fast_tanh::tanh_f32(ag);
-            }
-            for ((h2, &c2), &ao) in hr.iter_mut().zip(cr.iter()).zip(ao) {
-                *h2 = sigmoid(ao) * super::fast_tanh::tanh_f32(c2);
-            }
+        #[cfg(target_arch = "x86_64")]
+        if super::fast_tanh::has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA, checked just above.
+            unsafe { wide::pointwise_fwd(g, c, h_out, c_out, hd) };
+        } else {
+            pointwise_fwd(g, c, h_out, c_out, hd);
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        pointwise_fwd(g, c, h_out, c_out, hd);
         Ok((CpuStorage::F32(out), Shape::from_dims(&[2, b, hd])))
     }
 
@@ -301,30 +295,99 @@ impl CustomOp2 for LstmPointwise {
         let (c2, dh, dc_in) = (&res[b * hd..], &grad[..b * hd], &grad[b * hd..]);
         let mut dg = vec![0.0f32; b * 4 * hd];
         let mut dc = vec![0.0f32; b * hd];
-        for r in 0..b {
-            let (gr, dgr) = (&g[r * 4 * hd..(r + 1) * 4 * hd], &mut dg[r * 4 * hd..(r + 1) * 4 * hd]);
-            let (ai, rest) = gr.split_at(hd);
-            let (af, rest) = rest.split_at(hd);
-            let (ag, ao) = rest.split_at(hd);
-            let (dai, rest) = dgr.split_at_mut(hd);
-            let (daf, rest) = rest.split_at_mut(hd);
-            let (dag, dao) = rest.split_at_mut(hd);
-            let row = r * hd..(r + 1) * hd;
-            let (c0, c2, dh, dc_in, dc) =
-                (&c0[row.clone()], &c2[row.clone()], &dh[row.clone()], &dc_in[row.clone()], &mut dc[row]);
-            for k in 0..hd {
-                let (i, f) = (sigmoid(ai[k]), sigmoid(af[k]));
-                let (gg, o) = (super::fast_tanh::tanh_f32(ag[k]), sigmoid(ao[k]));
-                let tc = super::fast_tanh::tanh_f32(c2[k]);
-                let dc2 = dc_in[k] + dh[k] * o * (1.0 - tc * tc);
-                dai[k] = dc2 * gg * i * (1.0 - i);
-                daf[k] = dc2 * c0[k] * f * (1.0 - f);
-                dag[k] = dc2 * i * (1.0 - gg * gg);
-                dao[k] = dh[k] * tc * o * (1.0 - o);
-                dc[k] = dc2 * f;
-            }
+        #[cfg(target_arch = "x86_64")]
+        if super::fast_tanh::has_avx2_fma() {
+            // SAFETY: the CPU has AVX2 and FMA, checked just above.
+            unsafe { wide::pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd) };
+        } else {
+            pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd);
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd);
         let dev = c.device();
         Ok((Some(Tensor::from_vec(dg, (b, 4 * hd), dev)?), Some(Tensor::from_vec(dc, (b, hd), dev)?)))
+    }
+}
+
+/// The forward pass of [`LstmPointwise`] over whole rows: `c' = σ(f)·c + σ(i)·tanh(g)` and
+/// `h' = σ(o)·tanh(c')`. Compiled at the CPU's vector width with FMA by [`wide`] where it has
+/// them (the scalar fallback gives the same bits: see [`super::fast_tanh::tanh_f32`]).
+#[inline(always)]
+fn pointwise_fwd(g: &[f32], c: &[f32], h_out: &mut [f32], c_out: &mut [f32], hd: usize) {
+    let rows = h_out.chunks_exact_mut(hd).zip(c_out.chunks_exact_mut(hd)).zip(c.chunks_exact(hd));
+    for (gr, ((hr, cr), c0)) in g.chunks_exact(4 * hd).zip(rows) {
+        let (ai, rest) = gr.split_at(hd);
+        let (af, rest) = rest.split_at(hd);
+        let (ag, ao) = rest.split_at(hd);
+        // Iterators, not indices: no bounds checks, so the loops vectorise.
+        for ((((c2, &c0), &ai), &af), &ag) in cr.iter_mut().zip(c0).zip(ai).zip(af).zip(ag) {
+            *c2 = sigmoid(af) * c0 + sigmoid(ai) * super::fast_tanh::tanh_f32(ag);
+        }
+        for ((h2, &c2), &ao) in hr.iter_mut().zip(cr.iter()).zip(ao) {
+            *h2 = sigmoid(ao) * super::fast_tanh::tanh_f32(c2);
+        }
+    }
+}
+
+/// The backward pass of [`LstmPointwise`]: the gate and cell-state gradients from the
+/// pre-activations, `c`, `c'` and the gradients of `h'` and `c'`, as [`pointwise_fwd`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn pointwise_bwd(
+    g: &[f32],
+    c0: &[f32],
+    c2: &[f32],
+    dh: &[f32],
+    dc_in: &[f32],
+    dg: &mut [f32],
+    dc: &mut [f32],
+    hd: usize,
+) {
+    for r in 0..dc.len() / hd {
+        let (gr, dgr) = (&g[r * 4 * hd..(r + 1) * 4 * hd], &mut dg[r * 4 * hd..(r + 1) * 4 * hd]);
+        let (ai, rest) = gr.split_at(hd);
+        let (af, rest) = rest.split_at(hd);
+        let (ag, ao) = rest.split_at(hd);
+        let (dai, rest) = dgr.split_at_mut(hd);
+        let (daf, rest) = rest.split_at_mut(hd);
+        let (dag, dao) = rest.split_at_mut(hd);
+        let row = r * hd..(r + 1) * hd;
+        let (c0, c2, dh, dc_in, dc) =
+            (&c0[row.clone()], &c2[row.clone()], &dh[row.clone()], &dc_in[row.clone()], &mut dc[row]);
+        for k in 0..hd {
+            let (i, f) = (sigmoid(ai[k]), sigmoid(af[k]));
+            let (gg, o) = (super::fast_tanh::tanh_f32(ag[k]), sigmoid(ao[k]));
+            let tc = super::fast_tanh::tanh_f32(c2[k]);
+            let dc2 = dc_in[k] + dh[k] * o * (1.0 - tc * tc);
+            dai[k] = dc2 * gg * i * (1.0 - i);
+            daf[k] = dc2 * c0[k] * f * (1.0 - f);
+            dag[k] = dc2 * i * (1.0 - gg * gg);
+            dao[k] = dh[k] * tc * o * (1.0 - o);
+            dc[k] = dc2 * f;
+        }
+    }
+}
+
+/// The pointwise passes compiled for AVX2 and FMA (the same operations, rounded the same way).
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn pointwise_fwd(g: &[f32], c: &[f32], h_out: &mut [f32], c_out: &mut [f32], hd: usize) {
+        super::pointwise_fwd(g, c, h_out, c_out, hd)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn pointwise_bwd(
+        g: &[f32],
+        c0: &[f32],
+        c2: &[f32],
+        dh: &[f32],
+        dc_in: &[f32],
+        dg: &mut [f32],
+        dc: &mut [f32],
+        hd: usize,
+    ) {
+        super::pointwise_bwd(g, c0, c2, dh, dc_in, dg, dc, hd)
     }
 }
