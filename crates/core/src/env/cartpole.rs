@@ -165,7 +165,7 @@ mod lanes {
 
         /// AVX2 registers per call.
         const G: usize = LANES / 4;
-        const _: () = assert!(LANES % 4 == 0, "whole AVX2 registers of float64 lanes");
+        const _: () = assert!(LANES.is_multiple_of(4), "whole AVX2 registers of float64 lanes");
 
         /// Struct-of-arrays across the lanes: the states are loaded one register per
         /// environment and transposed, so each expression is one vector instruction per four

@@ -268,7 +268,7 @@ mod tests {
         let mut rng = rand::rngs::SmallRng::seed_from_u64(7);
         let mut xs: Vec<f64> = specials.to_vec();
         xs.extend((0..100_000).map(|_| rng.random_range(-1.0..1.0)));
-        while xs.len() % 4 != 0 {
+        while !xs.len().is_multiple_of(4) {
             xs.push(0.1);
         }
         for lanes in xs.chunks_exact(4) {

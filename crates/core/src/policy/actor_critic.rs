@@ -22,6 +22,7 @@ use super::distributions::{
     categorical_entropy, categorical_log_prob, gaussian_entropy, gaussian_log_prob, sample_categorical,
     sample_gaussian,
 };
+use super::fused_pair;
 use super::lstm::{CoreState, LstmCell, RecurrentSpec};
 use super::mlp::{Activation, Mlp, MlpInit};
 use super::params::{FileHeader, ParamStore, read_file, read_spec, write_atomic};
@@ -368,6 +369,12 @@ impl ActorCritic {
     pub fn forward(&self, obs: &Tensor) -> Result<PolicyOutput> {
         let obs = &self.encode(obs)?;
         let (head, value) = match &self.body {
+            Body::Separate { actor, critic } if fused_pair::applies(obs, actor, critic) => {
+                // Both networks as one op ([`fused_pair`]): `[B, k + 1]`, the value last.
+                let both = fused_pair::forward(obs, actor, critic)?;
+                let k = self.spec.head_dim();
+                (both.narrow(1, 0, k)?, both.narrow(1, k, 1)?)
+            }
             Body::Separate { actor, critic } => (actor.forward(obs)?, critic.forward(obs)?),
             Body::Shared { torso, pi, v } => {
                 let h = torso.forward(obs)?;

@@ -100,6 +100,29 @@ pub(crate) fn tanh_grad_into(y: &[f32], g: &[f32], out: &mut Vec<f32>) {
     tanh_grad_loop(y, g, out)
 }
 
+/// `g ← g ⊙ (1 − y²)` in place: [`tanh_grad_into`] for a gradient buffer the caller owns.
+pub(crate) fn tanh_grad_in_place(g: &mut [f32], y: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked just above.
+            return unsafe { wide::tanh_grad_in_place_avx512(g, y) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { wide::tanh_grad_in_place_avx2(g, y) };
+        }
+    }
+    tanh_grad_in_place_loop(g, y)
+}
+
+#[inline(always)]
+fn tanh_grad_in_place_loop(g: &mut [f32], y: &[f32]) {
+    for (g, &y) in g.iter_mut().zip(y) {
+        *g *= 1.0 - y * y;
+    }
+}
+
 #[inline(always)]
 fn tanh_loop(xs: &mut [f32]) {
     xs.iter_mut().for_each(|v| *v = tanh_f32(*v));
@@ -133,6 +156,16 @@ mod wide {
     #[target_feature(enable = "avx2")]
     pub(super) fn tanh_grad_avx2(y: &[f32], g: &[f32], out: &mut [f32]) {
         super::tanh_grad_loop(y, g, out)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn tanh_grad_in_place_avx512(g: &mut [f32], y: &[f32]) {
+        super::tanh_grad_in_place_loop(g, y)
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub(super) fn tanh_grad_in_place_avx2(g: &mut [f32], y: &[f32]) {
+        super::tanh_grad_in_place_loop(g, y)
     }
 }
 

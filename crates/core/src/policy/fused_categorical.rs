@@ -14,10 +14,14 @@
 //! ```
 //!
 //! (the score function of a softmax policy, Williams 1992; the entropy's gradient follows
-//! from `∂ℓ_k/∂z_j = [k = j] − p_j`). The actions get no gradient.
+//! from `∂ℓ_k/∂z_j = [k = j] − p_j`). The actions get no gradient. Each forward pass keeps
+//! `p` (the entropy's `ℓ` too) for its backward pass, which so evaluates no exponential or
+//! logarithm.
 //!
 //! Only f32 logits on the CPU take these ops; anything else goes through Candle's generic
 //! ops ([`super::distributions`]), which give the same values up to rounding.
+
+use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 
@@ -32,13 +36,13 @@ pub(crate) fn applies(logits: &Tensor) -> bool {
 /// `log π(a)` `[B]` of `actions` (`[B]`, u8/u32/i64 indices) under the categorical with
 /// `logits` `[B, n]` (f32, CPU: see [`applies`]); differentiable in the logits.
 pub(crate) fn log_prob(logits: &Tensor, actions: &Tensor) -> Result<Tensor> {
-    Ok(logits.contiguous()?.apply_op2(&actions.contiguous()?, LogProb)?)
+    Ok(logits.contiguous()?.apply_op2(&actions.contiguous()?, LogProb { probs: Mutex::new(Vec::new()) })?)
 }
 
 /// The entropy `−Σ p log p` `[B]` of the categorical with `logits` `[B, n]` (f32, CPU);
 /// differentiable.
 pub(crate) fn entropy(logits: &Tensor) -> Result<Tensor> {
-    Ok(logits.contiguous()?.apply_op1(Entropy)?)
+    Ok(logits.contiguous()?.apply_op1(Entropy { saved: Mutex::new((Vec::new(), Vec::new())) })?)
 }
 
 /// `ℓ = log_softmax(z)` of one row into `out`.
@@ -77,7 +81,15 @@ fn actions_of(s: &CpuStorage, l: &Layout, rows: usize, n: usize) -> candle_core:
     }
 }
 
-struct LogProb;
+/// The error of a lock whose holder panicked.
+fn poisoned() -> candle_core::Error {
+    candle_core::Error::Msg("herd-categorical: a forward pass panicked".into())
+}
+
+struct LogProb {
+    /// `p` of every row, `[B × n]`.
+    probs: Mutex<Vec<f32>>,
+}
 
 impl CustomOp2 for LogProb {
     fn name(&self) -> &'static str {
@@ -93,12 +105,14 @@ impl CustomOp2 for LogProb {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (z, rows, n) = logits_of(sz, lz)?;
         let actions = actions_of(sa, la, rows, n)?;
-        let mut ell = vec![0.0f32; n];
+        let mut probs = vec![0.0f32; rows * n];
         let mut out = Vec::with_capacity(rows);
-        for (row, &a) in z.chunks_exact(n.max(1)).zip(&actions) {
-            log_softmax_row(row, &mut ell);
-            out.push(ell[a]);
+        for ((row, p), &a) in z.chunks_exact(n.max(1)).zip(probs.chunks_exact_mut(n.max(1))).zip(&actions) {
+            log_softmax_row(row, p);
+            out.push(p[a]);
+            p.iter_mut().for_each(|v| *v = v.exp());
         }
+        *self.probs.lock().map_err(|_| poisoned())? = probs;
         Ok((CpuStorage::F32(out), Shape::from(rows)))
     }
 
@@ -111,29 +125,33 @@ impl CustomOp2 for LogProb {
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (rows, n) = logits.dims2()?;
         let grad = grad_res.contiguous()?;
-        let (z_store, z_layout) = logits.storage_and_layout();
         let (g_store, g_layout) = grad.storage_and_layout();
         let (a_store, a_layout) = actions.storage_and_layout();
-        let z = cpu_f32(&z_store, z_layout, "logits")?;
         let g = cpu_f32(&g_store, g_layout, "gradient")?;
         let acts = match &*a_store {
             candle_core::Storage::Cpu(c) => actions_of(c, a_layout, rows, n)?,
             _ => candle_core::bail!("herd-categorical: actions are not on the CPU"),
         };
+        let probs = self.probs.lock().map_err(|_| poisoned())?;
+        if probs.len() != rows * n {
+            candle_core::bail!("herd-categorical: backward without its forward pass");
+        }
         let mut dz = vec![0.0f32; rows * n];
-        for (((row, d), &a), &g) in
-            z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(&acts).zip(g)
+        for (((p, d), &a), &g) in
+            probs.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(&acts).zip(g)
         {
-            log_softmax_row(row, d);
             // d ← g · ([j = a] − p_j)
-            d.iter_mut().for_each(|v| *v = -g * v.exp());
+            d.iter_mut().zip(p).for_each(|(v, &p)| *v = -g * p);
             d[a] += g;
         }
         Ok((Some(Tensor::from_vec(dz, (rows, n), logits.device())?), None))
     }
 }
 
-struct Entropy;
+struct Entropy {
+    /// `ℓ` and `p` of every row, `[B × n]` each.
+    saved: Mutex<(Vec<f32>, Vec<f32>)>,
+}
 
 impl CustomOp1 for Entropy {
     fn name(&self) -> &'static str {
@@ -142,30 +160,41 @@ impl CustomOp1 for Entropy {
 
     fn cpu_fwd(&self, sz: &CpuStorage, lz: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (z, rows, n) = logits_of(sz, lz)?;
-        let mut ell = vec![0.0f32; n];
+        let mut ell = vec![0.0f32; rows * n];
+        let mut probs = vec![0.0f32; rows * n];
         let mut out = Vec::with_capacity(rows);
-        for row in z.chunks_exact(n.max(1)).take(rows) {
-            log_softmax_row(row, &mut ell);
-            out.push(-ell.iter().map(|&l| l.exp() * l).sum::<f32>());
+        for ((row, l), p) in
+            z.chunks_exact(n.max(1)).zip(ell.chunks_exact_mut(n.max(1))).zip(probs.chunks_exact_mut(n.max(1)))
+        {
+            log_softmax_row(row, l);
+            p.iter_mut().zip(&*l).for_each(|(p, &l)| *p = l.exp());
+            out.push(-p.iter().zip(&*l).map(|(&p, &l)| p * l).sum::<f32>());
         }
+        *self.saved.lock().map_err(|_| poisoned())? = (ell, probs);
         Ok((CpuStorage::F32(out), Shape::from(rows)))
     }
 
     fn bwd(&self, logits: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let (rows, n) = logits.dims2()?;
         let grad = grad_res.contiguous()?;
-        let (z_store, z_layout) = logits.storage_and_layout();
         let (h_store, h_layout) = res.storage_and_layout();
         let (g_store, g_layout) = grad.storage_and_layout();
-        let z = cpu_f32(&z_store, z_layout, "logits")?;
         let h = cpu_f32(&h_store, h_layout, "entropy")?;
         let g = cpu_f32(&g_store, g_layout, "gradient")?;
+        let saved = self.saved.lock().map_err(|_| poisoned())?;
+        let (ell, probs) = (&saved.0, &saved.1);
+        if ell.len() != rows * n || probs.len() != rows * n {
+            candle_core::bail!("herd-categorical: backward without its forward pass");
+        }
         let mut dz = vec![0.0f32; rows * n];
-        for (((row, d), &h), &g) in z.chunks_exact(n.max(1)).zip(dz.chunks_exact_mut(n.max(1))).zip(h).zip(g)
+        let w = n.max(1);
+        for ((((l, p), d), &h), &g) in
+            ell.chunks_exact(w).zip(probs.chunks_exact(w)).zip(dz.chunks_exact_mut(w)).zip(h).zip(g)
         {
-            log_softmax_row(row, d);
             // d ← −g · p_j (ℓ_j + H)
-            d.iter_mut().for_each(|l| *l = -g * l.exp() * (*l + h));
+            for ((d, &l), &p) in d.iter_mut().zip(l).zip(p) {
+                *d = -g * p * (l + h);
+            }
         }
         Ok(Some(Tensor::from_vec(dz, (rows, n), logits.device())?))
     }

@@ -4,7 +4,7 @@
 //! Candle builds `Linear` + tanh from three graph nodes (a matmul, a broadcast bias add, the
 //! activation), each with its own output allocation, and differentiates the bias add as a
 //! reduction over a broadcast dimension — the single largest item of a train step's profile
-//! of the 64×64 actor-critic. This op runs the forward as one `gemm` call accumulating into
+//! of the 64×64 actor-critic. This op runs the forward as one product accumulating into
 //! rows preloaded with the bias, then the activation in place; its backward takes the
 //! activation's derivative `g' = g ⊙ act'(y)` once, then
 //!
@@ -12,9 +12,9 @@
 //! ∂x = g'·W        ∂W = g'ᵀ·x        ∂b = Σ_rows g'
 //! ```
 //!
-//! as two `gemm` calls and one column sum (∂x is skipped when `x` carries no gradient, as an
+//! as two products and one column sum (∂x is skipped when `x` carries no gradient, as an
 //! observation batch does). The maths is the textbook one of a dense layer (Goodfellow et
-//! al. 2016, *Deep Learning*, §6.5); `gemm` is the crate Candle's own CPU matmul calls, with
+//! al. 2016, *Deep Learning*, §6.5); the products are [`super::matmul`]'s (`gemm`, the crate Candle's own CPU matmul calls, or a loop for a skinny shape), with
 //! the same threading (`RAYON_NUM_THREADS`, [`super::set_matmul_threads`]).
 //!
 //! Only contiguous f32 tensors on the CPU take this path; anything else (f64, a GPU device)
@@ -23,9 +23,9 @@
 use std::borrow::Cow;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Shape, Tensor};
-use gemm::{Parallelism, gemm};
 
 use super::fast_tanh::{cpu_f32, f32_of, tanh_grad_into, tanh_in_place};
+use super::matmul::{View, matmul, repeat_rows};
 use super::mlp::Activation;
 use crate::Result;
 
@@ -49,66 +49,6 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Activation>) -> Re
 
 struct FusedLinear {
     act: Option<Activation>,
-}
-
-/// Products below this many multiply-adds run on the calling thread whatever the thread
-/// setting: measured here (`herd bench policy`), splitting even a batch-1024 forward of the
-/// 64×64 network (4 M multiply-adds a layer) over two threads made it slower, not faster.
-const PARALLEL_MIN_MACS: usize = 1 << 24;
-
-/// Batch-size-aware threading: one thread for small products, else the configured count
-/// ([`super::matmul_threads`]).
-fn parallelism(macs: usize) -> Parallelism {
-    if macs < PARALLEL_MIN_MACS {
-        return Parallelism::None;
-    }
-    match super::matmul_threads() {
-        0 | 1 => Parallelism::None,
-        n => Parallelism::Rayon(n),
-    }
-}
-
-/// `dst[m×n] (+)= lhs[m×k]·rhs[k×n]` with element strides given as (row, column) pairs;
-/// `accumulate` keeps what `dst` holds.
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [f32],
-    accumulate: bool,
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-) {
-    assert!(dst.len() >= m * n, "herd-fused-linear: destination too small");
-    assert!(m == 0 || k == 0 || (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len(), "lhs out of bounds");
-    assert!(k == 0 || n == 0 || (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(), "rhs out of bounds");
-    // SAFETY: the asserts above keep every element gemm reads or writes inside the slices;
-    // dst is row-major m × n (row stride n, column stride 1) and does not alias the inputs
-    // (it is borrowed mutably while they are borrowed shared).
-    unsafe {
-        gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            if accumulate { 1.0 } else { 0.0 },
-            1.0,
-            false,
-            false,
-            false,
-            parallelism(m * n * k),
-        )
-    }
 }
 
 impl CustomOp3 for FusedLinear {
@@ -136,12 +76,16 @@ impl CustomOp3 for FusedLinear {
                 lb.shape()
             );
         }
-        let mut y = Vec::with_capacity(rows * fan_out);
-        for _ in 0..rows {
-            y.extend_from_slice(b);
-        }
+        let mut y = repeat_rows(b, rows);
         // y[B×out] += x[B×in] · Wᵀ, where Wᵀ[i, o] = W[o, i] sits at o·in + i.
-        matmul((rows, fan_out, fan_in), &mut y, true, x, (fan_in, 1), w, (1, fan_in));
+        matmul(
+            (rows, fan_out, fan_in),
+            &mut y,
+            (fan_out, 1),
+            true,
+            View::rows(x, fan_in),
+            View::transposed(w, fan_in),
+        );
         match self.act {
             None => {}
             Some(Activation::Tanh) => tanh_in_place(&mut y),
@@ -188,11 +132,25 @@ impl CustomOp3 for FusedLinear {
         }
         // ∂W[out×in] = g'ᵀ · x: g'ᵀ[o, r] = g'[r, o] at r·out + o.
         let mut dw = vec![0.0f32; fan_out * fan_in];
-        matmul((fan_out, fan_in, rows), &mut dw, false, &gp, (1, fan_out), xv, (fan_in, 1));
+        matmul(
+            (fan_out, fan_in, rows),
+            &mut dw,
+            (fan_in, 1),
+            false,
+            View::transposed(&gp, fan_out),
+            View::rows(xv, fan_in),
+        );
         let dx = if x.track_op() {
             // ∂x[B×in] = g' · W.
             let mut dx = vec![0.0f32; rows * fan_in];
-            matmul((rows, fan_in, fan_out), &mut dx, false, &gp, (fan_out, 1), wv, (fan_in, 1));
+            matmul(
+                (rows, fan_in, fan_out),
+                &mut dx,
+                (fan_in, 1),
+                false,
+                View::rows(&gp, fan_out),
+                View::rows(wv, fan_in),
+            );
             Some(Tensor::from_vec(dx, (rows, fan_in), dev)?)
         } else {
             None

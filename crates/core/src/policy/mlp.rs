@@ -75,6 +75,21 @@ impl Mlp {
         Ok(Self { layers, activation: init.activation, activate_last: init.activate_last })
     }
 
+    /// The layers, input first.
+    pub(crate) fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
+    /// The nonlinearity between layers.
+    pub(crate) fn activation(&self) -> Activation {
+        self.activation
+    }
+
+    /// Whether the last layer is activated too.
+    pub(crate) fn activate_last(&self) -> bool {
+        self.activate_last
+    }
+
     /// Applies the network to a `[batch × in]` tensor.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
