@@ -629,9 +629,10 @@ pub(crate) mod tests {
             .collect()
     }
 
-    /// Every kernel (and gemm) against a plain f64 triple loop, over shapes on both sides of
-    /// each threshold, every operand layout (row-major or transposed), a strided destination
-    /// (written transposed, or inside a wider row), with and without accumulation.
+    /// Every kernel (its AVX2 and its portable loop) and gemm against a plain f64 triple loop,
+    /// over shapes on both sides of each threshold, every operand layout (row-major or
+    /// transposed), a strided destination (written transposed, or inside a wider row), with
+    /// and without accumulation.
     #[test]
     fn matches_a_triple_loop_for_every_shape_and_layout() {
         let dims = [1usize, 2, 3, 7, 8, 9, 31, 33, 64, 130];
@@ -658,21 +659,31 @@ pub(crate) mod tests {
                         let p = Product { m, n, k, dst_rs: drs, dst_cs: dcs, accumulate: acc, lhs, rhs };
                         let which = p.kernel().or_else(|| p.transposed().kernel());
                         checked[which.map_or(3, |w| w as usize)] += 1;
-                        for i in 0..m {
-                            for j in 0..n {
-                                let mut want = if acc { init[i * drs + j * dcs] as f64 } else { 0.0 };
-                                let mut mag = want.abs();
-                                for q in 0..k {
-                                    let x = lhs.data[i * lhs.rs + q * lhs.cs] as f64
-                                        * rhs.data[q * rhs.rs + j * rhs.cs] as f64;
-                                    want += x;
-                                    mag += x.abs();
+                        // The portable loops too (the dispatch above takes the AVX2 ones on
+                        // a CPU that has them), on the product as the dispatch saw it.
+                        let mut portable = init.clone();
+                        match (p.kernel(), p.transposed().kernel()) {
+                            (Some(kn), _) => run_generic::<false>(kn, &p, &mut portable),
+                            (None, Some(kn)) => run_generic::<false>(kn, &p.transposed(), &mut portable),
+                            (None, None) => portable.clone_from(&dst),
+                        }
+                        for dst in [&dst, &portable] {
+                            for i in 0..m {
+                                for j in 0..n {
+                                    let mut want = if acc { init[i * drs + j * dcs] as f64 } else { 0.0 };
+                                    let mut mag = want.abs();
+                                    for q in 0..k {
+                                        let x = lhs.data[i * lhs.rs + q * lhs.cs] as f64
+                                            * rhs.data[q * rhs.rs + j * rhs.cs] as f64;
+                                        want += x;
+                                        mag += x.abs();
+                                    }
+                                    let got = dst[i * drs + j * dcs] as f64;
+                                    assert!(
+                                        (got - want).abs() <= 1e-6 * (1.0 + mag),
+                                        "{m}×{k}·{k}×{n} layout {layout} ({i},{j}): {got} vs {want}"
+                                    );
                                 }
-                                let got = dst[i * drs + j * dcs] as f64;
-                                assert!(
-                                    (got - want).abs() <= 1e-6 * (1.0 + mag),
-                                    "{m}×{k}·{k}×{n} layout {layout} ({i},{j}): {got} vs {want}"
-                                );
                             }
                         }
                         // Nothing outside the destination's elements was touched.
@@ -682,9 +693,13 @@ pub(crate) mod tests {
                                 is_dst[i * drs + j * dcs] = true;
                             }
                         }
-                        for (x, (&d, &i0)) in dst.iter().zip(&init).enumerate() {
+                        for (x, ((&d, &g), &i0)) in dst.iter().zip(&portable).zip(&init).enumerate() {
                             if !is_dst[x] {
-                                assert_eq!(d, i0, "{m}×{k}·{k}×{n} layout {layout}: wrote outside at {x}");
+                                assert_eq!(
+                                    (d, g),
+                                    (i0, i0),
+                                    "{m}×{k}·{k}×{n} layout {layout}: wrote outside at {x}"
+                                );
                             }
                         }
                     }
