@@ -81,26 +81,8 @@ pub(crate) fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// `g ⊙ (1 − y²)` into `out`, the gradient through `y = tanh(x)`, as wide as
+/// `g ← g ⊙ (1 − y²)` in place, the gradient through `y = tanh(x)`, as wide as
 /// [`tanh_in_place`] (bit-identical at every width too: a subtraction and two products).
-pub(crate) fn tanh_grad_into(y: &[f32], g: &[f32], out: &mut Vec<f32>) {
-    out.clear();
-    out.resize(y.len().min(g.len()), 0.0);
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, checked just above.
-            return unsafe { wide::tanh_grad_avx512(y, g, out) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { wide::tanh_grad_avx2(y, g, out) };
-        }
-    }
-    tanh_grad_loop(y, g, out)
-}
-
-/// `g ← g ⊙ (1 − y²)` in place: [`tanh_grad_into`] for a gradient buffer the caller owns.
 pub(crate) fn tanh_grad_in_place(g: &mut [f32], y: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -128,13 +110,6 @@ fn tanh_loop(xs: &mut [f32]) {
     xs.iter_mut().for_each(|v| *v = tanh_f32(*v));
 }
 
-#[inline(always)]
-fn tanh_grad_loop(y: &[f32], g: &[f32], out: &mut [f32]) {
-    for ((o, &y), &g) in out.iter_mut().zip(y).zip(g) {
-        *o = g * (1.0 - y * y);
-    }
-}
-
 /// The loops above compiled for wider vector units; LLVM vectorises each at its width.
 #[cfg(target_arch = "x86_64")]
 mod wide {
@@ -146,16 +121,6 @@ mod wide {
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn tanh_avx2(xs: &mut [f32]) {
         super::tanh_loop(xs)
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub(super) fn tanh_grad_avx512(y: &[f32], g: &[f32], out: &mut [f32]) {
-        super::tanh_grad_loop(y, g, out)
-    }
-
-    #[target_feature(enable = "avx2")]
-    pub(super) fn tanh_grad_avx2(y: &[f32], g: &[f32], out: &mut [f32]) {
-        super::tanh_grad_loop(y, g, out)
     }
 
     #[target_feature(enable = "avx512f")]
@@ -241,8 +206,8 @@ impl CustomOp2 for TanhGrad {
         match (y, g) {
             (CpuStorage::F32(y), CpuStorage::F32(g)) => {
                 let (y, g) = (contiguous(y, ly)?, contiguous(g, lg)?);
-                let mut out = Vec::new();
-                tanh_grad_into(y, g, &mut out);
+                let mut out = g.to_vec();
+                tanh_grad_in_place(&mut out, y);
                 Ok((CpuStorage::F32(out), shape))
             }
             (CpuStorage::F64(y), CpuStorage::F64(g)) => {
@@ -288,8 +253,8 @@ mod tests {
             assert_eq!(w.to_bits(), tanh_f32(*x).to_bits(), "tanh({x})");
         }
         let g: Vec<f32> = (0..xs.len()).map(|i| 1.5 - (i % 7) as f32 * 0.43).collect();
-        let mut grad = Vec::new();
-        tanh_grad_into(&wide, &g, &mut grad);
+        let mut grad = g.clone();
+        tanh_grad_in_place(&mut grad, &wide);
         assert_eq!(grad.len(), xs.len());
         for ((y, g), d) in wide.iter().zip(&g).zip(&grad) {
             assert_eq!(d.to_bits(), (g * (1.0 - y * y)).to_bits(), "grad at y = {y}");

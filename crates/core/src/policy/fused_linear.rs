@@ -24,7 +24,7 @@ use std::borrow::Cow;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Shape, Tensor};
 
-use super::fast_tanh::{cpu_f32, f32_of, tanh_grad_into, tanh_in_place};
+use super::fast_tanh::{cpu_f32, f32_of};
 use super::matmul::{View, matmul, repeat_rows};
 use super::mlp::Activation;
 use crate::Result;
@@ -86,10 +86,8 @@ impl CustomOp3 for FusedLinear {
             View::rows(x, fan_in),
             View::transposed(w, fan_in),
         );
-        match self.act {
-            None => {}
-            Some(Activation::Tanh) => tanh_in_place(&mut y),
-            Some(Activation::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+        if let Some(act) = self.act {
+            act.apply_in_place(&mut y);
         }
         Ok((CpuStorage::F32(y), Shape::from((rows, fan_out))))
     }
@@ -114,16 +112,13 @@ impl CustomOp3 for FusedLinear {
         let y = cpu_f32(&y_store, y_layout, "output")?;
         let (xv, wv) = (cpu_f32(&x_store, x_layout, "x")?, cpu_f32(&w_store, w_layout, "weight")?);
 
-        // g' = g ⊙ act'(y): tanh' = 1 − y², relu' = [y > 0].
+        // g' = g ⊙ act'(y).
         let gp: Cow<'_, [f32]> = match self.act {
             None => Cow::Borrowed(g),
-            Some(Activation::Tanh) => {
-                let mut gp = Vec::new();
-                tanh_grad_into(y, g, &mut gp);
+            Some(act) => {
+                let mut gp = g.to_vec();
+                act.grad_in_place(&mut gp, y);
                 Cow::Owned(gp)
-            }
-            Some(Activation::Relu) => {
-                Cow::Owned(g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect())
             }
         };
         let mut db = vec![0.0f32; fan_out];

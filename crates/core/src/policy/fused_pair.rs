@@ -29,7 +29,7 @@ use std::sync::Mutex;
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 
-use super::fast_tanh::{cpu_f32, f32_of, tanh_grad_in_place, tanh_in_place};
+use super::fast_tanh::{cpu_f32, f32_of};
 use super::matmul::{View, matmul, repeat_rows};
 use super::mlp::{Activation, Mlp};
 use crate::{HerdError, Result};
@@ -130,25 +130,6 @@ impl FusedPair {
             })
             .collect()
     }
-
-    fn activate(&self, y: &mut [f32]) {
-        match self.act {
-            Activation::Tanh => tanh_in_place(y),
-            Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-        }
-    }
-
-    /// `g ← g ⊙ act'(y)` for an activation's output `y`.
-    fn activation_grad(&self, g: &mut [f32], y: &[f32]) {
-        match self.act {
-            Activation::Tanh => tanh_grad_in_place(g, y),
-            Activation::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| {
-                if y <= 0.0 {
-                    *g = 0.0
-                }
-            }),
-        }
-    }
 }
 
 /// The two diagonal blocks of one layer, `dst[:, ..oa] (+)= lhs_a · rhs_a` and
@@ -221,7 +202,7 @@ impl CustomOp3 for FusedPair {
                 .run(&mut y, s.oa, true);
             }
             if l < last {
-                self.activate(&mut y);
+                self.act.apply_in_place(&mut y);
                 saved.push(std::mem::take(&mut y));
             }
         }
@@ -262,7 +243,7 @@ impl CustomOp3 for FusedPair {
             let (wa, wc, ba, bc) = offsets[l];
             let out = s.out();
             if l + 1 < self.shapes.len() {
-                self.activation_grad(&mut gp, &saved[l]);
+                self.act.grad_in_place(&mut gp, &saved[l]);
             }
             for row in gp.chunks_exact(out) {
                 db[ba..ba + s.oa].iter_mut().zip(&row[..s.oa]).for_each(|(d, &v)| *d += v);

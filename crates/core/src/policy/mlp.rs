@@ -22,6 +22,27 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// The nonlinearity of every element in place (the fused ops' forward passes).
+    pub(crate) fn apply_in_place(self, y: &mut [f32]) {
+        match self {
+            Activation::Tanh => super::fast_tanh::tanh_in_place(y),
+            Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+        }
+    }
+
+    /// `g ← g ⊙ act'` in place, the derivative read from the activation's output `y`:
+    /// tanh' = 1 − y², relu' = [y > 0] (the fused ops' backward passes).
+    pub(crate) fn grad_in_place(self, g: &mut [f32], y: &[f32]) {
+        match self {
+            Activation::Tanh => super::fast_tanh::tanh_grad_in_place(g, y),
+            Activation::Relu => g.iter_mut().zip(y).for_each(|(g, &y)| {
+                if y <= 0.0 {
+                    *g = 0.0
+                }
+            }),
+        }
+    }
+
     pub(crate) fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Activation::Tanh => super::fast_tanh::tanh(x)?,
