@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use herd_actor::env_check::{compare, random_steps};
 use herd_actor::python::{GymOptions, GymProvider, Vectorization, bench_bridge, gym_twin};
-use herd_core::env::{EnvProvider, VecEnvOptions};
+use herd_core::env::{EnvProvider, EnvRegistry, VecEnvOptions};
 use herd_core::{Actions, HerdError, Space, VecEnv, VectorEnv};
 
 /// Vectorised steps of each exactness comparison (≥ 10 000, many episodes per environment).
@@ -41,6 +41,22 @@ fn exact(id: &str, n: usize, seed: u64) {
 #[test]
 fn cartpole_through_the_bridge_is_bitwise_the_native_one() {
     exact("CartPole-v1", 8, 42);
+}
+
+#[test]
+fn the_registrys_struct_of_arrays_cartpole_is_bitwise_gymnasiums() {
+    // What the actor steps for CartPole-v1 (`CartPoleVec`), on two threads with a scalar tail:
+    // 130 environments, the first 128 in four-lane registers on the calling thread.
+    let (n, seed) = (130, 17);
+    let opts_n = VecEnvOptions { num_envs: n, seed, threads: 2 };
+    let mut native = EnvRegistry::builtin().make_vec("CartPole-v1", &opts_n).unwrap();
+    let steps = 2_000;
+    let mut bridged = gym_twin("CartPole-v1", n, seed, steps + 1, &opts()).unwrap();
+    let report = compare(native.as_mut(), &mut bridged, steps, seed ^ 0x5eed).unwrap();
+    assert!(report.identical(), "{report}");
+    assert_eq!(report.steps, steps);
+    println!("{report}");
+    assert!(report.episodes >= 20 * n, "too few resets to test autoreset: {report}");
 }
 
 #[test]

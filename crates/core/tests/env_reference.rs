@@ -30,9 +30,10 @@ use std::cell::Cell;
 use std::collections::BTreeMap;
 
 use herd_core::env::{
-    Action, ClassicEnv, Env, LANES, MountainCarContinuous, Pendulum, Seeding, StepOutcome, make, make_seeded,
+    Action, CartPoleVec, ClassicEnv, Env, LANES, MountainCarContinuous, Pendulum, Seeding, StepOutcome, make,
+    make_seeded,
 };
-use herd_core::{HerdError, Space};
+use herd_core::{Actions, HerdError, Space, VecEnv, VectorEnv};
 use serde_json::Value;
 
 const REFERENCE_FILE: &str = "env_trajectories.json";
@@ -399,6 +400,85 @@ fn cartpole_reference_trajectories_match_through_the_vectorised_kernel() {
     assert!(total.failures.is_empty(), "{} mismatches:\n{}", total.failures.len(), shown.join("\n"));
 }
 
+#[test]
+fn cartpole_reference_trajectories_match_through_the_struct_of_arrays_vec_env() {
+    // Every CartPole case of the file at once, three copies each (so that every case runs in
+    // a four-lane register and in the scalar tail), in `CartPoleVec`, the registry's
+    // CartPole-v1: each environment starts in its case's state (restored from a snapshot) and
+    // takes its case's actions, up to the step that ends the case's first episode (the vector
+    // env resets there; `continue_after_terminated` goes on past it in Gymnasium).
+    let doc = common::load(REFERENCE_FILE);
+    let env_doc = doc.get("envs").and_then(|e| e.get("CartPole-v1")).expect("CartPole-v1 cases");
+    let mut cases = Vec::new();
+    for kind in ["seeded", "from_state", "continue_after_terminated"] {
+        for (i, case) in env_doc.get(kind).and_then(Value::as_array).into_iter().flatten().enumerate() {
+            let ctx = format!("CartPole-v1 {kind} #{i}");
+            let start =
+                common::f64s(field(case, if kind == "seeded" { "reset_state" } else { "state" }, &ctx));
+            cases.push((ctx, start, case));
+        }
+    }
+    assert!(!cases.is_empty(), "no CartPole-v1 cases");
+    let n = 3 * cases.len();
+    let mut snap = VecEnv::make("CartPole-v1", n, 0, 1).unwrap().snapshot();
+    for i in 0..n {
+        let start = &cases[i % cases.len()].1;
+        snap.envs[i].set_state(start).unwrap();
+        for (o, s) in snap.obs[4 * i..4 * i + 4].iter_mut().zip(start) {
+            *o = *s as f32;
+        }
+    }
+    let mut venv = CartPoleVec::new(n, 0, 2).unwrap();
+    venv.restore(snap).unwrap();
+    let expected: Vec<Expected> = cases.iter().map(|(ctx, _, case)| Expected::parse(case, ctx)).collect();
+    let mut dev = Deviations::default();
+    let mut running = vec![true; n];
+    for t in 0.. {
+        if !running.iter().any(|&r| r) {
+            break;
+        }
+        let actions: Vec<i64> = (0..n)
+            .map(|i| {
+                if !running[i] {
+                    return 0;
+                }
+                match expected[i % cases.len()].action(t, &cases[i % cases.len()].0) {
+                    StoredAction::Discrete(a) => a,
+                    StoredAction::Continuous(_) => panic!("CartPole acts discretely"),
+                }
+            })
+            .collect();
+        venv.step(Actions::Discrete(&actions)).unwrap();
+        let states = venv.snapshot().envs;
+        for i in 0..n {
+            if !running[i] {
+                continue;
+            }
+            let (ctx, _, _) = &cases[i % cases.len()];
+            let want = &expected[i % cases.len()];
+            let ctx = format!("{ctx} step {t} (CartPoleVec env {i})");
+            let (term, trunc) = (venv.terminated()[i], venv.truncated()[i]);
+            let outcome =
+                StepOutcome { reward: f64::from(venv.rewards()[i]), terminated: term, truncated: trunc };
+            if term || trunc {
+                // The episode's last observation (its state is gone: the env has reset).
+                dev.steps += 1;
+                dev.obs(&ctx, venv.final_obs(i).unwrap(), &common::f64s(&want.obs[t]));
+                dev.reward(&ctx, outcome.reward, want.rewards[t]);
+                dev.flag(&ctx, "terminated", term, want.terminated[t]);
+                dev.flag(&ctx, "truncated", trunc, want.truncated[t]);
+                running[i] = false;
+            } else {
+                want.check(&mut dev, &ctx, t, &venv.obs()[4 * i..4 * i + 4], outcome, &states[i].state());
+                running[i] = t + 1 < want.actions.len();
+            }
+        }
+    }
+    println!("{} environments, {} env-steps", n, dev.steps);
+    let shown: Vec<_> = dev.failures.iter().take(MAX_REPORTED).cloned().collect();
+    assert!(dev.failures.is_empty(), "{} mismatches:\n{}", dev.failures.len(), shown.join("\n"));
+}
+
 /// Parses one bound of a Gymnasium `Box` repr: `[ -1. 2.5 inf]` or a scalar `-2.0`.
 fn parse_bound(text: &str, dim: usize) -> Vec<f32> {
     let text = text.trim();
@@ -667,5 +747,24 @@ fn stepping_and_observing_never_allocate() {
         }
         let allocations = ALLOCATIONS.with(Cell::get) - before;
         assert_eq!(allocations, 0, "{id}: the step path allocated {allocations} times");
+    }
+    // The registry's CartPole-v1 vector env, one and two threads (the calling thread's part;
+    // the episode lists are reserved up front), episodes ending on most steps.
+    for threads in [1, 2] {
+        let mut venv = CartPoleVec::new(300, 5, threads).unwrap();
+        let actions: Vec<Vec<i64>> =
+            (0..2).map(|k| (0..300).map(|i| ((i + k) % 2) as i64).collect()).collect();
+        let before = ALLOCATIONS.with(Cell::get);
+        let mut episodes = 0;
+        for t in 0..1000 {
+            venv.step(Actions::Discrete(&actions[t % 2])).unwrap();
+            episodes += venv.completed_episodes().len();
+        }
+        let allocations = ALLOCATIONS.with(Cell::get) - before;
+        assert_eq!(
+            allocations, 0,
+            "CartPoleVec, {threads} threads: the step path allocated {allocations} times"
+        );
+        assert!(episodes > 300, "only {episodes} episodes ended");
     }
 }

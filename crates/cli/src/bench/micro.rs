@@ -14,7 +14,7 @@ use herd_core::advantage::vtrace::{VTraceInput, VTraceOutput, VTraceParams, vtra
 use herd_core::env::vec_env::{Actions, VecEnv};
 use herd_core::optim::{Optimizer, OptimizerKind};
 use herd_core::policy::{ActBatch, ActorCritic, PolicySpec};
-use herd_core::{Space, env};
+use herd_core::{Space, VectorEnv, env};
 use rand::{Rng, SeedableRng};
 use serde_json::json;
 
@@ -157,10 +157,19 @@ pub(crate) fn run_suite(suite: &str, opts: &BenchOptions) -> Result<Vec<Measurem
 /// (as `../shared/peers/env_steps.py` does), auto-reset included.
 fn bench_envs(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
     const POOL: usize = 64;
-    for id in ["CartPole-v1", "Acrobot-v1", "Pendulum-v1"] {
+    let registry = env::EnvRegistry::builtin();
+    // What the actor steps (the registry's vector env: for CartPole the struct-of-arrays
+    // `CartPoleVec`), and for CartPole also the generic `VecEnv` it replaces.
+    for (id, generic) in
+        [("CartPole-v1", false), ("CartPole-v1", true), ("Acrobot-v1", false), ("Pendulum-v1", false)]
+    {
         for n in [1usize, 16, 256, 1024] {
             for threads in [1usize, 2] {
-                let mut venv = VecEnv::make(id, n, 0, threads)?;
+                let mut venv: Box<dyn VectorEnv> = if generic {
+                    Box::new(VecEnv::make(id, n, 0, threads)?)
+                } else {
+                    registry.make_vec(id, &env::VecEnvOptions { num_envs: n, seed: 0, threads })?
+                };
                 let mut rng = rand::rngs::SmallRng::seed_from_u64(12345);
                 let space = venv.action_space().clone();
                 let (discrete, continuous): (Vec<Vec<i64>>, Vec<Vec<f32>>) = match &space {
@@ -194,8 +203,12 @@ fn bench_envs(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
                 let sps = |s: f64| n as f64 / s;
                 emit(Measurement {
                     suite: "envs",
-                    name: format!("{id} vec-step"),
-                    params: json!({"env": id, "n": n, "threads": threads}),
+                    name: if generic {
+                        format!("{id} vec-step, generic VecEnv")
+                    } else {
+                        format!("{id} vec-step")
+                    },
+                    params: json!({"env": id, "n": n, "threads": threads, "impl": if generic { "VecEnv" } else { "registry" }}),
                     value: sps(sec),
                     min: sps(slowest),
                     max: sps(fastest),

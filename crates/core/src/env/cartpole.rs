@@ -39,8 +39,8 @@ const FORCE_MAG: f64 = 10.0;
 /// Seconds between state updates.
 const TAU: f64 = 0.02;
 /// `12 * 2 * math.pi / 360`, evaluated left to right as in Python.
-const THETA_THRESHOLD_RADIANS: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
-const X_THRESHOLD: f64 = 2.4;
+pub(crate) const THETA_THRESHOLD_RADIANS: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
+pub(crate) const X_THRESHOLD: f64 = 2.4;
 /// Each state component of a new episode is drawn from U(−RESET_BOUND, RESET_BOUND).
 const RESET_BOUND: f64 = 0.05;
 
@@ -66,55 +66,79 @@ impl CartPole {
     }
 
     fn draw_initial_state(&mut self) {
-        for s in &mut self.state {
-            *s = self.rng.uniform(-RESET_BOUND, RESET_BOUND);
-        }
+        self.state = initial_state(&mut self.rng);
         self.steps_beyond_terminated = None;
+    }
+
+    /// An environment in exactly this state (for [`super::CartPoleVec`]'s snapshots).
+    pub(crate) fn from_parts(state: [f64; 4], steps_beyond_terminated: Option<u32>, rng: EnvRng) -> Self {
+        Self { state, steps_beyond_terminated, rng }
+    }
+
+    /// The state, `steps_beyond_terminated` and generator, as [`CartPole::from_parts`] takes them.
+    pub(crate) fn into_parts(self) -> ([f64; 4], Option<u32>, EnvRng) {
+        (self.state, self.steps_beyond_terminated, self.rng)
     }
 
     /// Applies Gymnasium's termination and reward rules to the state just stepped into.
     #[inline(always)]
     fn settle(&mut self) -> StepOutcome {
-        let [x, _, theta, _] = self.state;
-
-        // Gymnasium's four comparisons, kept as they are: a NaN state does not terminate,
-        // where `!(-b..=b).contains(&x)` would say it does. (`lanes` makes the same four.)
-        #[allow(clippy::manual_range_contains)]
-        let terminated = x < -X_THRESHOLD
-            || x > X_THRESHOLD
-            || theta < -THETA_THRESHOLD_RADIANS
-            || theta > THETA_THRESHOLD_RADIANS;
-        self.reward(terminated)
+        self.reward(is_terminal(&self.state))
     }
 
     /// The step's outcome given whether its new state is terminal.
     #[inline(always)]
     fn reward(&mut self, terminated: bool) -> StepOutcome {
-        // Gymnasium rewards the terminating step, and no step after it while the state stays
-        // out of bounds; a state that comes back within bounds is rewarded again.
-        let reward = if !terminated {
-            1.0
-        } else if let Some(steps) = self.steps_beyond_terminated.as_mut() {
-            *steps = steps.saturating_add(1);
-            0.0
-        } else {
-            self.steps_beyond_terminated = Some(0);
-            1.0
-        };
+        let reward = reward_of(terminated, &mut self.steps_beyond_terminated);
         StepOutcome { reward, terminated, truncated: false }
+    }
+}
+
+/// A new episode's state, `[x, ẋ, θ, θ̇]` each from U(−0.05, 0.05), drawn in that order.
+#[inline]
+pub(crate) fn initial_state(rng: &mut EnvRng) -> [f64; 4] {
+    std::array::from_fn(|_| rng.uniform(-RESET_BOUND, RESET_BOUND))
+}
+
+/// Whether a state is terminal: Gymnasium's four comparisons, kept as they are (a NaN state
+/// does not terminate, where `!(-b..=b).contains(&x)` would say it does; the vector kernels
+/// make the same four).
+#[inline(always)]
+pub(crate) fn is_terminal(&[x, _, theta, _]: &[f64; 4]) -> bool {
+    #[allow(clippy::manual_range_contains)]
+    let out = x < -X_THRESHOLD
+        || x > X_THRESHOLD
+        || theta < -THETA_THRESHOLD_RADIANS
+        || theta > THETA_THRESHOLD_RADIANS;
+    out
+}
+
+/// The reward of a step whose new state is (or is not) terminal, updating Gymnasium's
+/// `steps_beyond_terminated`: the terminating step is rewarded, no step after it while the
+/// state stays out of bounds; a state that comes back within bounds is rewarded again.
+#[inline(always)]
+pub(crate) fn reward_of(terminated: bool, steps_beyond_terminated: &mut Option<u32>) -> f64 {
+    if !terminated {
+        1.0
+    } else if let Some(steps) = steps_beyond_terminated.as_mut() {
+        *steps = steps.saturating_add(1);
+        0.0
+    } else {
+        *steps_beyond_terminated = Some(0);
+        1.0
     }
 }
 
 /// The force of action 0 (push left) or 1 (push right).
 #[inline(always)]
-fn force_of(action: usize) -> f64 {
+pub(crate) fn force_of(action: usize) -> f64 {
     if action == 1 { FORCE_MAG } else { -FORCE_MAG }
 }
 
 /// One step of the dynamics from `[x, ẋ, θ, θ̇]`, given `sin θ` and `cos θ`, for one
 /// environment (`f64`) or for lanes of them ([`Real`]): one expression, rounded the same way.
 #[inline(always)]
-fn next_state<R: Real>(state: [R; 4], force: R, sintheta: R, costheta: R) -> [R; 4] {
+pub(crate) fn next_state<R: Real>(state: [R; 4], force: R, sintheta: R, costheta: R) -> [R; 4] {
     let c = R::splat;
     let [x, x_dot, theta, theta_dot] = state;
     let temp = (force + c(POLEMASS_LENGTH) * (theta_dot * theta_dot) * sintheta) / c(TOTAL_MASS);

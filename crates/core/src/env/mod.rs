@@ -15,6 +15,7 @@
 mod acrobot;
 mod builtin;
 mod cartpole;
+mod cartpole_vec;
 mod description;
 pub(crate) mod fork_join;
 pub mod minatar;
@@ -33,6 +34,7 @@ mod vector;
 pub use acrobot::Acrobot;
 pub use builtin::{BUILTINS, ClassicEnv, EnvSpec, GymEnv, MINATAR, builtin_specs, make, make_seeded, spec};
 pub use cartpole::CartPole;
+pub use cartpole_vec::CartPoleVec;
 pub use description::{BridgeOptions, EnvDescription, Vectorization};
 pub use minatar::MinAtar;
 pub use mountain_car::MountainCar;

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use super::vec_env::VecEnv;
 use super::vector::VectorEnv;
-use super::{Env, TimeLimit, builtin_specs, make};
+use super::{CartPoleVec, Env, TimeLimit, builtin_specs, make};
 use crate::observations::ObsDType;
 use crate::{HerdError, Result, Space};
 
@@ -130,8 +130,9 @@ impl EnvRegistry {
         Self::default()
     }
 
-    /// herd's built-in environments, the classic-control ones and MinAtar's (statically
-    /// dispatched [`VecEnv`]s of [`super::GymEnv`]).
+    /// herd's built-in environments, the classic-control ones and MinAtar's: statically
+    /// dispatched [`VecEnv`]s of [`super::GymEnv`], and for `CartPole-v1` the struct-of-arrays
+    /// [`CartPoleVec`], which steps identically.
     pub fn builtin() -> Self {
         let mut r = Self::new();
         for spec in builtin_specs() {
@@ -139,7 +140,13 @@ impl EnvRegistry {
                 EnvInfo::builtin(spec.id).unwrap_or_else(|e| unreachable!("built-in {}: {e}", spec.id));
             let id = spec.id;
             let make: Factory = Arc::new(move |o: &VecEnvOptions| {
-                Ok(Box::new(VecEnv::make(id, o.num_envs, o.seed, o.threads)?) as Box<dyn VectorEnv>)
+                Ok(match id {
+                    // Column by column, bit for bit the generic VecEnv's (its module says how).
+                    "CartPole-v1" => {
+                        Box::new(CartPoleVec::new(o.num_envs, o.seed, o.threads)?) as Box<dyn VectorEnv>
+                    }
+                    _ => Box::new(VecEnv::make(id, o.num_envs, o.seed, o.threads)?),
+                })
             });
             r.entries.push(Entry { info, make });
         }

@@ -25,6 +25,16 @@ impl<E: Env> TimeLimit<E> {
         Self { inner, max_episode_steps, elapsed: 0 }
     }
 
+    /// `inner` with `elapsed` steps of its episode taken (for [`super::CartPoleVec`]'s snapshots).
+    pub(crate) fn from_parts(inner: E, max_episode_steps: Option<u32>, elapsed: u32) -> Self {
+        Self { inner, max_episode_steps, elapsed }
+    }
+
+    /// The wrapped environment, the limit and the steps taken, as [`TimeLimit::from_parts`] takes them.
+    pub(crate) fn into_parts(self) -> (E, Option<u32>, u32) {
+        (self.inner, self.max_episode_steps, self.elapsed)
+    }
+
     /// Steps taken in the current episode.
     pub fn elapsed_steps(&self) -> u32 {
         self.elapsed

@@ -26,7 +26,7 @@ use crate::{HerdError, Result, Space};
 
 /// Fewer environments than this per thread are all stepped on the calling thread: below it,
 /// the fork and join cost more than they save.
-const MIN_ENVS_PER_THREAD: usize = 64;
+pub(crate) const MIN_ENVS_PER_THREAD: usize = 64;
 
 /// Everything a [`VecEnv`] needs to continue exactly where it was (see [`VecEnv::snapshot`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -391,30 +391,13 @@ impl<E: Env> VecEnv<E> {
                 next_step,
             )?,
         }
-        self.completed.clear();
-        // Eight environments' flags at a time as the bytes of one word: only the set bytes
-        // (the environments whose episode ended, a few percent) are visited.
-        const WORD: usize = 8;
-        // Shifts and ORs of the bytes, which LLVM combines into one load (a copy into a byte
-        // array read back as a word would stall on store forwarding).
-        let word =
-            |flags: &[bool]| flags.iter().enumerate().fold(0u64, |w, (j, &f)| w | (u64::from(f) << (8 * j)));
-        for (w, (terms, truncs)) in self.terminated.chunks(WORD).zip(self.truncated.chunks(WORD)).enumerate()
-        {
-            let mut ended = word(terms) | word(truncs);
-            while ended != 0 {
-                let j = ended.trailing_zeros() as usize / 8;
-                ended &= !(0xff << (8 * j));
-                let i = w * WORD + j;
-                let (term, trunc, slot) = (terms[j], truncs[j], &self.slots[i]);
-                self.completed.push(EpisodeRecord {
-                    env: i,
-                    episode_return: slot.last_return,
-                    length: slot.last_len,
-                    truncated: trunc && !term,
-                });
-            }
-        }
+        let slots = &self.slots;
+        collect_completed(
+            &self.terminated,
+            &self.truncated,
+            |i| (slots[i].last_return, slots[i].last_len),
+            &mut self.completed,
+        );
         Ok(())
     }
 
@@ -471,6 +454,44 @@ impl<E: Env> VecEnv<E> {
     /// Environment `i`, for inspection.
     pub fn env(&self, i: usize) -> &E {
         &self.slots[i].env
+    }
+}
+
+/// Replaces `completed` with one record per environment whose `terminated` or `truncated`
+/// flag is set, in environment order; `episode(i)` gives the return and length of the
+/// episode environment `i` just ended.
+#[inline]
+pub(crate) fn collect_completed(
+    terminated: &[bool],
+    truncated: &[bool],
+    episode: impl Fn(usize) -> (f64, u32),
+    completed: &mut Vec<EpisodeRecord>,
+) {
+    completed.clear();
+    // Eight environments' flags at a time as the bytes of one word (one load): only the set
+    // bytes (the environments whose episode ended, a few percent) are visited.
+    const WORD: usize = 8;
+    let word = |flags: &[bool]| {
+        // SAFETY: `bool` has the size and alignment of `u8`, and every bool is a valid u8.
+        let bytes = unsafe { std::slice::from_raw_parts(flags.as_ptr().cast::<u8>(), flags.len()) };
+        let mut w = [0u8; WORD];
+        w[..bytes.len()].copy_from_slice(bytes);
+        u64::from_le_bytes(w)
+    };
+    for (w, (terms, truncs)) in terminated.chunks(WORD).zip(truncated.chunks(WORD)).enumerate() {
+        let mut ended = word(terms) | word(truncs);
+        while ended != 0 {
+            let j = ended.trailing_zeros() as usize / 8;
+            ended &= !(0xff << (8 * j));
+            let i = w * WORD + j;
+            let (episode_return, length) = episode(i);
+            completed.push(EpisodeRecord {
+                env: i,
+                episode_return,
+                length,
+                truncated: truncs[j] && !terms[j],
+            });
+        }
     }
 }
 
