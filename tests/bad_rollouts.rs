@@ -687,6 +687,11 @@ impl Synthetic {
 }
 
 /// The last `metrics.csv` row's value of `column`.
+/// Lines of the run's `metrics.csv` (its header included).
+fn metric_lines(run: &std::path::Path) -> usize {
+    std::fs::read_to_string(run.join("metrics.csv")).map_or(0, |csv| csv.lines().count())
+}
+
 fn last_metric(run: &std::path::Path, column: &str) -> f64 {
     let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let mut lines = csv.lines();
@@ -700,8 +705,8 @@ fn last_metric(run: &std::path::Path, column: &str) -> f64 {
 /// velocities of ±1e30; behaviour log-probabilities of ±1e30; rewards of ±1e30 with every
 /// action 0; time-limit truncations with extreme final observations — then 1 200 that teach the
 /// policy one action (reward +1 for action 0, −1 for action 1, an honest uniform behaviour
-/// policy), which collapse its entropy (measured from `metrics.csv`: below 0.05 nats, from
-/// ln 2 ≈ 0.69); then a real actor, which must still bring CartPole to solved (mean of 20
+/// policy), which collapse its entropy (measured from `metrics.csv`, on a line written after
+/// the last of them: below 0.05 nats, from ln 2 ≈ 0.69); then a real actor, which must still bring CartPole to solved (mean of 20
 /// episodes ≥ 475) within 60 s.
 #[test]
 fn after_synthetic_rollouts_a_real_actor_still_solves() {
@@ -747,8 +752,19 @@ fn after_synthetic_rollouts_a_real_actor_still_solves() {
             accepted += send(&rt, &mut c, r).unwrap().accepted as u32;
         }
     }
-    assert!(accepted >= 2150, "the synthetic rollouts were accepted: {accepted} of 2200");
-    std::thread::sleep(Duration::from_millis(1500));
+    // The trainer writes `metrics.csv` once a second, on a rollout: after the loop its last
+    // line may be a second older than the last teaching update. One more teaching rollout after
+    // a second's pause makes the next line the state after every one of them.
+    let lines_before = metric_lines(&run);
+    std::thread::sleep(Duration::from_millis(1100));
+    let version = rt.block_on(c.status(pb::StatusRequest {})).unwrap().into_inner().policy_version;
+    accepted += send(&rt, &mut c, syn.rollout(join.actor_id, &join.session, &join.run_id, seq, version))
+        .unwrap()
+        .accepted as u32;
+    assert!(accepted >= 2150, "the synthetic rollouts were accepted: {accepted} of 2201");
+    wait_for(Duration::from_secs(30), "a metrics line after the teaching rollouts", || {
+        metric_lines(&run) > lines_before
+    });
     let entropy = last_metric(&run, "entropy");
     eprintln!(
         "entropy after the synthetic rollouts: {entropy:.3e} nats (uniform: {:.3})",
