@@ -25,11 +25,18 @@ fn run(cfg: &Path, run_dir: &Path, kill_at: Option<u64>) {
     if let Some(at) = kill_at {
         let rt = rt();
         let mut c = client(&rt, &url);
-        wait_for(Duration::from_secs(120), "training past the kill point with a checkpoint", || {
+        // Polled every millisecond, not wait_for's 50: on a fast machine these short runs pass
+        // from the kill point to their end in less than 50 ms.
+        let end = std::time::Instant::now() + Duration::from_secs(120);
+        loop {
             let s = status(&rt, &mut c);
             assert!(!s.finished, "the run finished before the kill point; raise the budget");
-            s.env_steps >= at && herd_learner::trainer::checkpoint::list(run_dir).unwrap().len() >= 2
-        });
+            if s.env_steps >= at && herd_learner::trainer::checkpoint::list(run_dir).unwrap().len() >= 2 {
+                break;
+            }
+            assert!(std::time::Instant::now() < end, "timed out waiting for training past the kill point");
+            std::thread::sleep(Duration::from_millis(1));
+        }
         learner.0.kill().unwrap();
         learner.0.wait().unwrap();
         let (l2, _) = start_learner(cfg, run_dir, &listen, &["--resume"], &[]);
@@ -91,7 +98,7 @@ fn check(name: &str, preset: &str, extra: &str, kill_at: u64) {
         &dir,
         preset,
         &format!(
-            "{extra}\n[actors]\ncount = 1\n[learner]\ndeterministic = true\ncheckpoint_every_seconds = 0.05\nkeep_checkpoints = 2\n"
+            "{extra}\n[actors]\ncount = 1\n[learner]\ndeterministic = true\ncheckpoint_every_seconds = 0.01\nkeep_checkpoints = 2\n"
         ),
     );
     run(&cfg, &dir.join("a"), None);

@@ -166,7 +166,7 @@ mod lanes {
     ) -> Option<u32> {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            if crate::env::simd::has_avx2_fma() {
                 // SAFETY: the CPU has the features the function is compiled for.
                 return Some(unsafe { avx2::step(envs, force, obs) });
             }

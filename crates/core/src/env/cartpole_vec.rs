@@ -1,13 +1,14 @@
 //! [`CartPoleVec`]: N `CartPole-v1` environments (Gymnasium's `CartPoleEnv` inside its
 //! 500-step `TimeLimit`) held column by column, every per-environment field in its own `[N]`
-//! array, so that one AVX2 instruction steps four environments and nothing else in a step is
-//! per environment except the few that end an episode.
+//! array, so that one AVX2 instruction steps four environments through the dynamics, and only
+//! the few environments whose episode ends leave the straight-line path.
 //!
 //! It is what [`crate::EnvRegistry::builtin`] builds for `CartPole-v1`, and it is bit for bit
 //! [`crate::VecEnv`] of [`crate::GymEnv`]: the same observations, rewards, flags, final
 //! observations and completed episodes at every step, the same random streams, and the same
-//! snapshot (a [`VecEnvSnapshot`] of `GymEnv`, so a checkpoint written by either restores into
-//! the other). The module's tests step both side by side.
+//! snapshot (a [`VecEnvSnapshot`] of `GymEnv`, so a checkpoint of `CartPole-v1` with its time
+//! limit, written by either, restores into the other). The module's tests step both side by
+//! side.
 //!
 //! What the generic [`crate::VecEnv`] does per environment and step — reading the slot, the
 //! `TimeLimit` counter, the reward rule, the running return and length, the flags — is here
@@ -20,6 +21,11 @@
 //! `Some` (restored from elsewhere) is stepped environment by environment with the full rule
 //! until none is left. So is the tail of N mod 4, and every environment on a CPU without AVX2
 //! and FMA: the same results either way.
+//!
+//! With `threads > 1`, workers step contiguous parts of whole blocks of 16 environments, each
+//! recording the episodes its part ended in a list of its own (on a cache line of its own), so
+//! no thread reads another's flags to find them; the columns start on cache lines, so parts
+//! share at most the line at each boundary of the narrow columns.
 //!
 //! Only same-step autoreset (Gymnasium's `SAME_STEP`, herd's actor's mode): a snapshot with
 //! environments waiting for a next-step reset is refused (the generic [`crate::VecEnv`] has
@@ -41,17 +47,17 @@ const W: usize = 4;
 
 /// Bytes per cache line.
 const LINE: usize = 64;
-/// Parts handed to workers start at multiples of this many environments: with every column
-/// starting a cache line ([`Column`]), no two workers then write the same line (one byte
-/// per environment is the narrowest column).
-const PART_ALIGN: usize = LINE;
+/// Parts handed to workers are whole blocks of this many environments (the kernel's block of
+/// four registers).
+const PART_ALIGN: usize = 16;
 
 /// One per-environment column whose first element starts a cache line (where the element's
-/// size divides the line's; the generators' column is left as it falls), so that workers
-/// writing disjoint parts never share a line. Dereferences to the `[len]` slice.
+/// size divides the line's and the allocation allows it; the generators' 40-byte column is
+/// left as it falls), so that parts of whole lines share none. Dereferences to the `[len]`
+/// slice.
 #[derive(Debug)]
 struct Column<T> {
-    /// `start` elements of padding, the column, then padding to `start + len + pad`.
+    /// `start` elements of padding, the column, then padding: `len + pad` elements in all.
     buf: Vec<T>,
     start: usize,
     len: usize,
@@ -69,9 +75,9 @@ impl<T: Clone> Column<T> {
         let fill = v[0].clone();
         buf.extend(std::iter::repeat_n(fill.clone(), start));
         buf.extend(v);
-        buf.extend(std::iter::repeat_n(fill, pad - start.min(pad)));
-        // Within the capacity reserved above: the buffer never moved.
-        debug_assert!(pad == 0 || buf.len() <= len + pad);
+        buf.extend(std::iter::repeat_n(fill, pad - start));
+        // Within the capacity reserved above, so the buffer never moved: the offset still holds.
+        debug_assert!(start == 0 || (buf[start..].as_ptr() as usize).is_multiple_of(LINE));
         Self { buf, start, len }
     }
 
@@ -184,11 +190,23 @@ columns! {
 }
 
 // SAFETY: the pointers are used only to build parts over disjoint ranges, one per worker,
-// while the owning `Columns` stays mutably borrowed (see `CartPoleVec::step`).
+// while the owning `Columns` stays mutably borrowed (see `CartPoleVec::step`); every column's
+// element type is `Send` (checked below), so handing a part to another thread is sound.
 unsafe impl Sync for RawColumns {}
+const _: fn() = || {
+    fn send<T: Send>() {}
+    send::<Columns>();
+    send::<EpisodeRecord>();
+};
+
+/// One part's list of ended episodes, on a cache line of its own (its worker writes the
+/// header every step).
+#[derive(Debug)]
+#[repr(align(64))]
+struct PartList(Vec<EpisodeRecord>);
 
 /// The base of the per-part episode lists, for handing each worker its own.
-struct RawLists(*mut Vec<EpisodeRecord>);
+struct RawLists(*mut PartList);
 
 // SAFETY: each worker takes only the list of its own part (see `CartPoleVec::step`).
 unsafe impl Sync for RawLists {}
@@ -201,7 +219,7 @@ impl RawLists {
     /// use that list meanwhile.
     unsafe fn get<'a>(&self, part: usize) -> &'a mut Vec<EpisodeRecord> {
         // SAFETY: by the caller's contract.
-        unsafe { &mut *self.0.add(part) }
+        unsafe { &mut (*self.0.add(part)).0 }
     }
 }
 
@@ -214,7 +232,7 @@ pub struct CartPoleVec {
     completed: Vec<EpisodeRecord>,
     /// With workers, the episodes each part ended on the last step (each worker writes its
     /// own, so the flags of other workers' environments are never read to find them).
-    part_completed: Vec<Vec<EpisodeRecord>>,
+    part_completed: Vec<PartList>,
     /// Some environment's `steps_beyond_terminated` is set: step one by one until none is.
     any_beyond: bool,
     /// The four-lane kernel runs on this CPU (AVX2 and FMA), and is not switched off.
@@ -236,7 +254,7 @@ impl CartPoleVec {
     /// [`crate::VecEnv::make_seeded`].
     pub fn make_seeded(n: usize, seed: u64, threads: usize, seeding: Seeding) -> Result<Self> {
         let invalid = |name, value: String, allowed| HerdError::InvalidParameter {
-            op: "CartPoleVec::new",
+            op: "CartPoleVec::make_seeded",
             name,
             value,
             allowed,
@@ -254,6 +272,9 @@ impl CartPoleVec {
                     invalid("threads", format!("{t} ({e})"), "a thread count the OS can start")
                 })?),
             };
+        // Room for every environment of the largest part to end an episode at once.
+        let parts = pool.as_ref().map_or(0, ForkJoin::parts);
+        let most = (0..parts).map(|p| part_range(n, parts, p).len()).max().unwrap_or(0);
         let probe = CartPole::new(0);
         let mut venv = Self {
             cols: Columns {
@@ -277,9 +298,7 @@ impl CartPoleVec {
             n,
             max_episode_steps: spec(ID)?.max_episode_steps,
             completed: Vec::with_capacity(n),
-            part_completed: (0..pool.as_ref().map_or(0, ForkJoin::parts))
-                .map(|_| Vec::with_capacity(n))
-                .collect(),
+            part_completed: (0..parts).map(|_| PartList(Vec::with_capacity(most))).collect(),
             any_beyond: false,
             kernel: lanes::available(),
             pool,
@@ -329,13 +348,11 @@ impl CartPoleVec {
             Mode { kernel: self.kernel && !self.any_beyond, max_episode_steps: self.max_episode_steps };
         match &self.pool {
             Some(pool) if n >= MIN_ENVS_PER_THREAD * pool.parts() => {
-                // Whole cache lines of every column per part (so whole registers too: only the
-                // last part has a scalar tail).
-                let chunk = n.div_ceil(pool.parts()).next_multiple_of(PART_ALIGN);
+                let parts = pool.parts();
                 let (raw, lists) = (self.cols.raw(), RawLists(self.part_completed.as_mut_ptr()));
-                debug_assert_eq!(self.part_completed.len(), pool.parts());
+                debug_assert_eq!(self.part_completed.len(), parts);
                 pool.run(&|part| {
-                    let (start, end) = ((part * chunk).min(n), ((part + 1) * chunk).min(n));
+                    let std::ops::Range { start, end } = part_range(n, parts, part);
                     // SAFETY: parts cover disjoint ranges within the columns and each has its
                     // own list (`part < parts`), and `run` returns only when every part is
                     // done, while `self.cols` and the lists stay mutably borrowed and unresized.
@@ -344,7 +361,7 @@ impl CartPoleVec {
                 });
                 self.completed.clear();
                 for list in &self.part_completed {
-                    self.completed.extend_from_slice(list);
+                    self.completed.extend_from_slice(&list.0);
                 }
             }
             _ => self.cols.whole(&mut self.completed).step(actions, mode),
@@ -397,6 +414,12 @@ impl CartPoleVec {
                 "the snapshot's episode statistics or observations do not fit {n} CartPole-v1 environments"
             )));
         }
+        if !(snap.pending_reset.is_empty() || snap.pending_reset.len() == n) {
+            return Err(misfit(format!(
+                "the snapshot has {} pending-reset flags for {n} environments",
+                snap.pending_reset.len()
+            )));
+        }
         if snap.pending_reset.iter().any(|&p| p) {
             return Err(misfit(
                 "the snapshot has environments waiting for a next-step reset; CartPoleVec resets in the same step"
@@ -442,6 +465,14 @@ impl CartPoleVec {
         self.kernel = false;
         self
     }
+}
+
+/// The environments of part `part` of `parts`: whole blocks of [`PART_ALIGN`] spread evenly,
+/// the last part ending at `n`.
+fn part_range(n: usize, parts: usize, part: usize) -> std::ops::Range<usize> {
+    let blocks = n.div_ceil(PART_ALIGN);
+    let at = |p: usize| (p * blocks / parts * PART_ALIGN).min(n);
+    at(part)..at(part + 1)
 }
 
 /// How a step goes: the four-lane kernel or not, and the time limit.
@@ -528,18 +559,7 @@ impl Part<'_> {
 mod lanes {
     use super::Part;
 
-    /// Whether this CPU runs the kernel (AVX2 and FMA on x86-64: the certified `sin`/`cos`
-    /// need the FMA).
-    pub(super) fn available() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    }
+    pub(super) use crate::env::simd::has_avx2_fma as available;
 
     /// Steps environments `0..4 · groups` of the part, four at a time. Only where
     /// [`available`], and where every `steps_beyond_terminated` of the part is `None`.
@@ -566,18 +586,18 @@ mod lanes {
         use crate::env::simd::x86::F64x4;
         use crate::env::trig::{fix_uncertified, sin_cos_x4};
 
-        /// Lanes `i..i + W` of a column.
+        /// Lanes `i..i + W` of a column (`i` a multiple of `W`).
         #[inline(always)]
         fn lanes(column: &[f64], i: usize) -> &[f64; W] {
-            let (chunk, _) = column[i..].split_first_chunk::<W>().expect("W lanes from i");
-            chunk
+            let (registers, _) = column.as_chunks::<W>();
+            &registers[i / W]
         }
 
-        /// Lanes `i..i + W` of a column, mutably.
+        /// Lanes `i..i + W` of a column, mutably (`i` a multiple of `W`).
         #[inline(always)]
         fn lanes_mut(column: &mut [f64], i: usize) -> &mut [f64; W] {
-            let (chunk, _) = column[i..].split_first_chunk_mut::<W>().expect("W lanes from i");
-            chunk
+            let (registers, _) = column.as_chunks_mut::<W>();
+            &mut registers[i / W]
         }
 
         /// Registers stepped together: four independent dependency chains (each three
@@ -780,7 +800,7 @@ mod tests {
     fn every_step_is_the_generic_vec_envs_with_and_without_the_kernel() {
         let mut rng = rand::rngs::SmallRng::seed_from_u64(20261224);
         for seeding in [Seeding::Herd, Seeding::Gymnasium] {
-            for (n, threads) in [(1, 1), (3, 1), (4, 1), (17, 1), (130, 2), (301, 3), (1024, 2)] {
+            for (n, threads) in [(1, 1), (3, 1), (4, 1), (17, 1), (130, 2), (200, 3), (301, 3), (1024, 2)] {
                 for kernel in [true, false] {
                     let mut fast = CartPoleVec::make_seeded(n, 9, threads, seeding).unwrap();
                     if !kernel {
@@ -834,6 +854,15 @@ mod tests {
         let mut rng2 = rng.clone();
         lockstep(&mut resumed, &mut slow, 300, &mut rng);
         lockstep(&mut fast, &mut other, 300, &mut rng2);
+        // Resets, seeded and from each environment's own stream, are the generic VecEnv's too.
+        resumed.reset_unseeded();
+        slow.reset_unseeded();
+        assert_eq!(VectorEnv::obs(&resumed), slow.obs());
+        lockstep(&mut resumed, &mut slow, 100, &mut rng);
+        resumed.reset(77);
+        slow.reset(77);
+        assert_eq!(VectorEnv::obs(&resumed), slow.obs());
+        lockstep(&mut resumed, &mut slow, 100, &mut rng);
     }
 
     #[test]
@@ -841,7 +870,7 @@ mod tests {
         // A state past the bound with `steps_beyond_terminated = Some(3)` (as a next-step
         // snapshot can hold after the pending reset was dropped): the next terminal step is
         // rewarded 0, and stepping stays identical to the generic VecEnv's throughout.
-        let mut slow = VecEnv::make(ID, 6, 2, 1).unwrap();
+        let mut slow = VecEnv::make(ID, 150, 2, 1).unwrap();
         let mut snap = serde_json::to_value(slow.snapshot()).unwrap();
         let cart = &mut snap["envs"][4]["inner"]["CartPole"];
         cart["steps_beyond_terminated"] = 3.into();
@@ -850,14 +879,19 @@ mod tests {
         // the episode counts as terminated, not truncated.
         snap["envs"][1]["elapsed"] = 499.into();
         snap["envs"][1]["inner"]["CartPole"]["state"][2] = (-0.3).into();
+        // The same in the worker's part (two threads: environments 80.. are the worker's).
+        let cart = &mut snap["envs"][140]["inner"]["CartPole"];
+        cart["steps_beyond_terminated"] = 1.into();
+        cart["state"][2] = (-0.5).into();
         let snap: VecEnvSnapshot<GymEnv> = serde_json::from_value(snap).unwrap();
         slow.restore(snap.clone()).unwrap();
-        let mut fast = CartPoleVec::new(6, 0, 1).unwrap();
+        let mut fast = CartPoleVec::new(150, 0, 2).unwrap();
         fast.restore(snap).unwrap();
         assert!(fast.any_beyond);
         let mut rng = rand::rngs::SmallRng::seed_from_u64(8);
         lockstep(&mut fast, &mut slow, 1, &mut rng);
         assert_eq!(VectorEnv::rewards(&fast)[4], 0.0, "no reward after termination");
+        assert_eq!(VectorEnv::rewards(&fast)[140], 0.0, "no reward after termination");
         assert!(VectorEnv::terminated(&fast)[1] && VectorEnv::truncated(&fast)[1]);
         let ended = VectorEnv::completed_episodes(&fast).iter().find(|e| e.env == 1).expect("env 1 ended");
         assert!(!ended.truncated && ended.length == 1, "{ended:?}");
@@ -932,6 +966,10 @@ mod tests {
         for _ in 0..60 {
             waiting.step(Actions::Discrete(&[1; 5])).unwrap();
         }
+        let mut short = waiting.snapshot();
+        short.pending_reset.truncate(2);
+        let e = fast.restore(short).unwrap_err().to_string();
+        assert!(e.contains("2 pending-reset flags"), "{e}");
         let mut snap = waiting.snapshot();
         snap.pending_reset[0] = true;
         let e = fast.restore(snap).unwrap_err().to_string();

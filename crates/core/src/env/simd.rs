@@ -27,6 +27,20 @@ impl Real for f64 {
     }
 }
 
+/// Whether this CPU runs the four-lane kernels ([`x86::F64x4`]): AVX2 and FMA on x86-64 (the
+/// certified `sin`/`cos` need the FMA); never elsewhere.
+#[inline]
+pub(crate) fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86 {
     //! Four float64 lanes in one AVX2 register.

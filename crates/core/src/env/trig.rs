@@ -275,7 +275,7 @@ mod tests {
             let x: [f64; 4] = lanes.try_into().unwrap();
             let mut forms = vec![sin_cos(&x)];
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            if crate::env::simd::has_avx2_fma() {
                 // SAFETY: the CPU has the features.
                 forms.push(unsafe { sin_cos_avx2(&x) });
             }
