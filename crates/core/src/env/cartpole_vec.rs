@@ -32,7 +32,7 @@
 //! both modes).
 
 use super::cartpole::{self, CartPole};
-use super::fork_join::ForkJoin;
+use super::fork_join::{ForkJoin, SplitChooser};
 use super::seeding::{EnvRng, Seeding};
 use super::vec_env::{Actions, EpisodeRecord, MIN_ENVS_PER_THREAD, VecEnvSnapshot};
 use super::{ClassicEnv, Env, GymEnv, TimeLimit, VectorEnv, spec};
@@ -239,6 +239,8 @@ pub struct CartPoleVec {
     kernel: bool,
     /// Workers for `threads > 1` (the calling thread steps the first part itself).
     pool: Option<ForkJoin>,
+    /// Whether a step is split across the workers, from the measured speed of both.
+    split: SplitChooser,
     observation_space: Space,
     action_space: Space,
 }
@@ -302,6 +304,7 @@ impl CartPoleVec {
             any_beyond: false,
             kernel: lanes::available(),
             pool,
+            split: SplitChooser::new(),
             observation_space: probe.observation_space(),
             action_space: probe.action_space(),
         };
@@ -346,8 +349,10 @@ impl CartPoleVec {
         let Actions::Discrete(actions) = actions else { unreachable!("validated against Discrete(2)") };
         let mode =
             Mode { kernel: self.kernel && !self.any_beyond, max_episode_steps: self.max_episode_steps };
+        let started = std::time::Instant::now();
+        let split = self.split.split();
         match &self.pool {
-            Some(pool) if n >= MIN_ENVS_PER_THREAD * pool.parts() => {
+            Some(pool) if split && n >= MIN_ENVS_PER_THREAD * pool.parts() => {
                 let parts = pool.parts();
                 let (raw, lists) = (self.cols.raw(), RawLists(self.part_completed.as_mut_ptr()));
                 debug_assert_eq!(self.part_completed.len(), parts);
@@ -365,6 +370,9 @@ impl CartPoleVec {
                 }
             }
             _ => self.cols.whole(&mut self.completed).step(actions, mode),
+        }
+        if self.pool.is_some() {
+            self.split.record(started.elapsed().as_secs_f64());
         }
         if self.any_beyond {
             self.any_beyond = self.cols.beyond.iter().any(Option::is_some);

@@ -1,8 +1,9 @@
-//! A tiny fork-join pool for [`crate::VecEnv`]: persistent workers that wait for the next step
-//! by spinning briefly and then parking.
+//! A tiny fork-join pool for [`crate::VecEnv`] and [`crate::env::CartPoleVec`]: persistent
+//! workers that wait for the next step by spinning briefly and then parking; and
+//! [`SplitChooser`], which decides from measured step times whether a step is split at all.
 //!
-//! A vectorised step of 1024 CartPoles takes ~35 µs on one core, so the fork and the join must
-//! cost well under a microsecond to be worth splitting. rayon's pool parks idle workers at
+//! A vectorised step of 1024 CartPoles takes ~10–35 µs on one core, so the fork and the join
+//! must cost well under a microsecond to be worth splitting. rayon's pool parks idle workers at
 //! once and a cross-pool `install` wakes them through a condition variable, which costs more
 //! than the work itself here. These workers spin for up to [`SPIN`] after each job (the next
 //! step usually arrives within that), then park; nothing is allocated per job.
@@ -166,6 +167,80 @@ impl Drop for ForkJoin {
     }
 }
 
+/// Steps between two probes of the mode not in use (milliseconds to seconds: the machine's
+/// state changes over minutes, and each probe moves the environments' data between caches).
+const PROBE_EVERY: u32 = 4096;
+/// Steps of one probe.
+const PROBE_STEPS: u32 = 8;
+/// The first steps of a probe, not counted: they move the environments' data between the
+/// cores' caches (and may wake a parked worker).
+const PROBE_WARMUP: u32 = 2;
+/// Weight of a new measurement in a mode's running average.
+const WEIGHT: f64 = 0.25;
+
+/// Whether a vectorised step goes to the [`ForkJoin`] pool or stays on the calling thread,
+/// chosen from the steps' own measured times: both are measured for a few steps at the start,
+/// the faster is used, and every [`PROBE_EVERY`] steps the other is measured again for a few
+/// steps. The results are the same either way (every environment is stepped on its own); only
+/// the speed differs. Splitting pays only where a part's work well exceeds the fork and the
+/// join, whose cost on a virtual machine varies from about 0.3 to 1.5 µs from minute to minute
+/// (BENCHMARKS.md): a fixed threshold is right in one state and wrong in the other, so more
+/// threads never make stepping much slower than one.
+#[derive(Debug, Clone)]
+pub(crate) struct SplitChooser {
+    /// Running averages of the seconds per step, `[on the calling thread, split]`; NaN until
+    /// measured.
+    average: [f64; 2],
+    /// Steps taken in the chosen mode since the last probe.
+    since_probe: u32,
+    /// Steps left of the current probe (or of the first measurements), and its mode.
+    probe: (u32, bool),
+    /// The mode chosen: `true` to split.
+    chosen: bool,
+}
+
+impl SplitChooser {
+    /// Measures splitting first, then the calling thread alone, then chooses.
+    pub(crate) fn new() -> Self {
+        Self { average: [f64::NAN; 2], since_probe: 0, probe: (PROBE_STEPS, true), chosen: true }
+    }
+
+    /// Whether the next step should be split.
+    pub(crate) fn split(&self) -> bool {
+        if self.probe.0 > 0 { self.probe.1 } else { self.chosen }
+    }
+
+    /// Records that a step taken as [`SplitChooser::split`] said took `seconds`.
+    pub(crate) fn record(&mut self, seconds: f64) {
+        let split = self.split();
+        if self.probe.0 > 0 {
+            if self.probe.0 <= PROBE_STEPS - PROBE_WARMUP {
+                self.average_in(split, seconds);
+            }
+            self.probe.0 -= 1;
+            if self.probe.0 == 0 {
+                if self.average[usize::from(!split)].is_nan() {
+                    self.probe = (PROBE_STEPS, !split);
+                } else {
+                    self.chosen = self.average[1] < self.average[0];
+                }
+            }
+            return;
+        }
+        self.average_in(split, seconds);
+        self.since_probe += 1;
+        if self.since_probe >= PROBE_EVERY {
+            self.since_probe = 0;
+            self.probe = (PROBE_STEPS, !self.chosen);
+        }
+    }
+
+    fn average_in(&mut self, split: bool, seconds: f64) {
+        let a = &mut self.average[usize::from(split)];
+        *a = if a.is_nan() { seconds } else { *a + WEIGHT * (seconds - *a) };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -185,6 +260,37 @@ mod tests {
             });
         }
         assert!(counts.iter().all(|c| c.load(Relaxed) == 2000));
+    }
+
+    /// Drives a chooser whose steps take `alone` or `split` seconds; returns how many of `steps`
+    /// steps it split.
+    fn drive(c: &mut SplitChooser, steps: usize, alone: f64, split: f64) -> usize {
+        (0..steps)
+            .filter(|_| {
+                let s = c.split();
+                c.record(if s { split } else { alone });
+                s
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_chooser_follows_the_faster_mode_and_keeps_probing_the_other() {
+        let mut c = SplitChooser::new();
+        // Splitting is faster: after the first measurements it splits, but for the probes.
+        let (every, probe) = (PROBE_EVERY as usize, PROBE_STEPS as usize);
+        let steps = 4 * every;
+        let split = drive(&mut c, steps, 2e-6, 1e-6);
+        assert!(c.split() || c.probe.0 > 0);
+        let probes = (steps / every) * probe;
+        assert!(split >= steps - probes - 2 * probe, "split {split} of {steps}");
+        assert!(split < steps, "the calling thread alone was measured too");
+        // The machine changes: splitting becomes slower. Within a probe or two it stops.
+        let split = drive(&mut c, steps, 1e-6, 3e-6);
+        assert!(split <= 2 * every + probes + probe, "split {split} of {steps}");
+        let last = drive(&mut c, 2 * every, 1e-6, 3e-6);
+        assert!(last <= 3 * probe, "still splitting {last} of {} steps", 2 * every);
+        assert!(last > 0, "the split mode is still probed");
     }
 
     #[test]

@@ -20,7 +20,7 @@
 //! future (every environment's physics, step counter and random generator, the running episode
 //! returns, the current observations), so a deterministic run can resume exactly.
 
-use crate::env::fork_join::ForkJoin;
+use crate::env::fork_join::{ForkJoin, SplitChooser};
 use crate::env::{Action, Env, GymEnv, LANES, Seeding, make_seeded};
 use crate::{HerdError, Result, Space};
 
@@ -154,6 +154,8 @@ pub struct VecEnv<E: Env = GymEnv> {
     completed: Vec<EpisodeRecord>,
     /// Workers for `threads > 1` (the calling thread steps the first chunk itself).
     pool: Option<ForkJoin>,
+    /// Whether a step is split across the workers, from the measured speed of both.
+    split: SplitChooser,
     autoreset: AutoReset,
 }
 
@@ -234,6 +236,7 @@ impl<E: Env> VecEnv<E> {
             truncated: vec![false; n],
             completed: Vec::with_capacity(n),
             pool,
+            split: SplitChooser::new(),
             autoreset: AutoReset::SameStep,
         };
         venv.reset(seed);
@@ -341,8 +344,11 @@ impl<E: Env> VecEnv<E> {
         let n = self.slots.len();
         self.validate(actions)?;
         let d = self.obs_dim;
+        let started = std::time::Instant::now();
         let chunk_envs = match &self.pool {
-            Some(pool) if n >= MIN_ENVS_PER_THREAD * pool.parts() => n.div_ceil(pool.parts()),
+            Some(pool) if self.split.split() && n >= MIN_ENVS_PER_THREAD * pool.parts() => {
+                n.div_ceil(pool.parts())
+            }
             _ => n,
         };
         let act_dim = self.action_space.flat_dim();
@@ -390,6 +396,9 @@ impl<E: Env> VecEnv<E> {
                 act_dim,
                 next_step,
             )?,
+        }
+        if self.pool.is_some() {
+            self.split.record(started.elapsed().as_secs_f64());
         }
         let slots = &self.slots;
         collect_completed(
