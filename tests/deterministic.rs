@@ -27,16 +27,12 @@ fn run(cfg: &Path, run_dir: &Path, kill_at: Option<u64>) {
         let mut c = client(&rt, &url);
         // Polled every millisecond, not wait_for's 50: on a fast machine these short runs pass
         // from the kill point to their end in less than 50 ms.
-        let end = std::time::Instant::now() + Duration::from_secs(120);
-        loop {
+        let (every, timeout) = (Duration::from_millis(1), Duration::from_secs(120));
+        wait_for_every(every, timeout, "training past the kill point with a checkpoint", || {
             let s = status(&rt, &mut c);
             assert!(!s.finished, "the run finished before the kill point; raise the budget");
-            if s.env_steps >= at && herd_learner::trainer::checkpoint::list(run_dir).unwrap().len() >= 2 {
-                break;
-            }
-            assert!(std::time::Instant::now() < end, "timed out waiting for training past the kill point");
-            std::thread::sleep(Duration::from_millis(1));
-        }
+            s.env_steps >= at && herd_learner::trainer::checkpoint::list(run_dir).unwrap().len() >= 2
+        });
         learner.0.kill().unwrap();
         learner.0.wait().unwrap();
         let (l2, _) = start_learner(cfg, run_dir, &listen, &["--resume"], &[]);

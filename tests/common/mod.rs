@@ -156,11 +156,21 @@ pub(crate) fn status(rt: &tokio::runtime::Runtime, c: &mut herd_wire::Client) ->
 }
 
 /// Polls `cond` every 50 ms until it holds, failing after `timeout` with `what`.
-pub(crate) fn wait_for(timeout: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+pub(crate) fn wait_for(timeout: Duration, what: &str, cond: impl FnMut() -> bool) {
+    wait_for_every(Duration::from_millis(50), timeout, what, cond)
+}
+
+/// Polls `cond` every `interval` until it holds, failing after `timeout` with `what`.
+pub(crate) fn wait_for_every(
+    interval: Duration,
+    timeout: Duration,
+    what: &str,
+    mut cond: impl FnMut() -> bool,
+) {
     let end = Instant::now() + timeout;
     while !cond() {
         assert!(Instant::now() < end, "timed out after {timeout:?} waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(interval);
     }
 }
 

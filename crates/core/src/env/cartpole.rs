@@ -39,8 +39,8 @@ const FORCE_MAG: f64 = 10.0;
 /// Seconds between state updates.
 const TAU: f64 = 0.02;
 /// `12 * 2 * math.pi / 360`, evaluated left to right as in Python.
-pub(crate) const THETA_THRESHOLD_RADIANS: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
-pub(crate) const X_THRESHOLD: f64 = 2.4;
+const THETA_THRESHOLD_RADIANS: f64 = 12.0 * 2.0 * std::f64::consts::PI / 360.0;
+const X_THRESHOLD: f64 = 2.4;
 /// Each state component of a new episode is drawn from U(−RESET_BOUND, RESET_BOUND).
 const RESET_BOUND: f64 = 0.05;
 
@@ -129,6 +129,20 @@ pub(crate) fn reward_of(terminated: bool, steps_beyond_terminated: &mut Option<u
     }
 }
 
+/// [`is_terminal`] for four lanes at once: bit `k` set where lane `k`'s new state is terminal,
+/// the same four comparisons (false for NaN). Only inside an `avx2,fma` function (see
+/// [`crate::env::simd::x86`]): both vector kernels, [`Env::step_lanes`]'s and
+/// [`super::CartPoleVec`]'s, test termination with it.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) fn terminal_lanes(x: R4, theta: R4) -> u32 {
+    let (x_max, theta_max) = (R4::splat(X_THRESHOLD), R4::splat(THETA_THRESHOLD_RADIANS));
+    x.lt_mask(-x_max) | x_max.lt_mask(x) | theta.lt_mask(-theta_max) | theta_max.lt_mask(theta)
+}
+/// Four float64 lanes.
+#[cfg(target_arch = "x86_64")]
+type R4 = crate::env::simd::x86::F64x4;
+
 /// The force of action 0 (push left) or 1 (push right).
 #[inline(always)]
 pub(crate) fn force_of(action: usize) -> f64 {
@@ -181,7 +195,7 @@ mod lanes {
 
     #[cfg(target_arch = "x86_64")]
     mod avx2 {
-        use super::super::{CartPole, THETA_THRESHOLD_RADIANS, X_THRESHOLD, next_state};
+        use super::super::{CartPole, next_state, terminal_lanes};
         use super::LANES;
         use crate::env::simd::Real;
         use crate::env::simd::x86::F64x4;
@@ -223,18 +237,11 @@ mod lanes {
                 }
             }
             let mut terminated = 0;
-            let (x_max, theta_max) = (F64x4::splat(X_THRESHOLD), F64x4::splat(THETA_THRESHOLD_RADIANS));
             let (force, _) = force.as_chunks::<4>();
             let (obs, _) = obs.as_chunks_mut::<4>();
             for g in 0..G {
                 let new = next_state(fields[g], F64x4::load(&force[g]), sin[g], cos[g]);
-                // x < −X || x > X || θ < −T || θ > T, lane-wise (false for NaN, as there).
-                let (x, theta) = (new[0], new[2]);
-                let out = x.lt_mask(-x_max)
-                    | x_max.lt_mask(x)
-                    | theta.lt_mask(-theta_max)
-                    | theta_max.lt_mask(theta);
-                terminated |= out << (4 * g);
+                terminated |= terminal_lanes(new[0], new[2]) << (4 * g);
                 let rows = F64x4::transpose(new);
                 for (k, row) in rows.into_iter().enumerate() {
                     let i = 4 * g + k;

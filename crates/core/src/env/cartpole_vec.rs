@@ -412,10 +412,21 @@ impl CartPoleVec {
                 snap.envs.len()
             )));
         }
-        if let Some((i, other)) =
-            snap.envs.iter().enumerate().find(|(_, e)| !matches!(e.inner(), ClassicEnv::CartPole(_)))
-        {
-            return Err(misfit(format!("environment {i} is {}, not CartPole-v1", other.id())));
+        let mut parts = Vec::with_capacity(n);
+        for (i, env) in snap.envs.into_iter().enumerate() {
+            let (inner, limit, elapsed) = env.into_parts();
+            match inner {
+                ClassicEnv::CartPole(cart) if limit == self.max_episode_steps => {
+                    parts.push((cart.into_parts(), elapsed))
+                }
+                other => {
+                    return Err(misfit(format!(
+                        "environment {i} is {} with time limit {limit:?}, not CartPole-v1 with {:?}",
+                        other.id(),
+                        self.max_episode_steps
+                    )));
+                }
+            }
         }
         if snap.ep_return.len() != n || snap.ep_len.len() != n || snap.obs.len() != n * OBS {
             return Err(misfit(format!(
@@ -433,22 +444,6 @@ impl CartPoleVec {
                 "the snapshot has environments waiting for a next-step reset; CartPoleVec resets in the same step"
                     .into(),
             ));
-        }
-        let mut parts = Vec::with_capacity(n);
-        for (i, env) in snap.envs.into_iter().enumerate() {
-            let (inner, limit, elapsed) = env.into_parts();
-            match inner {
-                ClassicEnv::CartPole(cart) if limit == self.max_episode_steps => {
-                    parts.push((cart.into_parts(), elapsed))
-                }
-                other => {
-                    return Err(misfit(format!(
-                        "environment {i} is {} with time limit {limit:?}, not CartPole-v1 with {:?}",
-                        other.id(),
-                        self.max_episode_steps
-                    )));
-                }
-            }
         }
         let c = &mut self.cols;
         for (i, ((state, beyond, rng), elapsed)) in parts.into_iter().enumerate() {
@@ -589,7 +584,7 @@ mod lanes {
     #[cfg(target_arch = "x86_64")]
     mod avx2 {
         use super::super::{OBS, Part, W};
-        use crate::env::cartpole::{THETA_THRESHOLD_RADIANS, X_THRESHOLD, force_of, next_state};
+        use crate::env::cartpole::{force_of, next_state, terminal_lanes};
         use crate::env::simd::Real;
         use crate::env::simd::x86::F64x4;
         use crate::env::trig::{fix_uncertified, sin_cos_x4};
@@ -645,7 +640,6 @@ mod lanes {
             max_episode_steps: Option<u32>,
         ) {
             let zero = F64x4::splat(0.0);
-            let (x_max, theta_max) = (F64x4::splat(X_THRESHOLD), F64x4::splat(THETA_THRESHOLD_RADIANS));
             let mut state = [[zero; 4]; G];
             let mut force = [zero; G];
             let mut sin = [zero; G];
@@ -681,13 +675,7 @@ mod lanes {
                 new[1].store(lanes_mut(p.x_dot, i));
                 new[2].store(lanes_mut(p.theta, i));
                 new[3].store(lanes_mut(p.theta_dot, i));
-                // x < −X || x > X || θ < −T || θ > T, lane-wise (false for NaN, as there).
-                let (x, theta) = (new[0], new[2]);
-                let out = x.lt_mask(-x_max)
-                    | x_max.lt_mask(x)
-                    | theta.lt_mask(-theta_max)
-                    | theta_max.lt_mask(theta);
-                terminated |= out << (g * W);
+                terminated |= terminal_lanes(new[0], new[2]) << (g * W);
                 let (rows, _) = p.obs[i * OBS..(i + W) * OBS].as_chunks_mut::<OBS>();
                 for (row, out) in F64x4::transpose(new).into_iter().zip(rows) {
                     row.store_f32(out);
