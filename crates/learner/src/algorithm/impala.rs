@@ -12,6 +12,9 @@
 //! Synchronous and transport-free: [`ImpalaLearner::learn`] takes validated rollouts and
 //! returns metrics, so tests drive it in-process and the server runs it on its own thread.
 //!
+//! Rewards are multiplied by `impala.reward_scale` first (the returns the critic learns are in
+//! those units; see the key's doc for why CartPole's preset uses 0.1).
+//!
 //! Truncation: a step that ended by the time limit is bootstrapped from the value of its final
 //! observation, folded into the reward with the trace cut there
 //! ([`herd_core::advantage::bootstrap_truncated`]), as SB3 does for GAE.
@@ -142,6 +145,11 @@ impl ImpalaLearner {
         let values_v: Vec<f32> = values.to_vec1()?;
 
         let gamma = self.cfg.gamma as f32;
+        // Scaled before the truncation bootstrap: γ·V(x_final) is already in the critic's units.
+        if self.cfg.reward_scale != 1.0 {
+            let scale = self.cfg.reward_scale as f32;
+            rewards.iter_mut().for_each(|r| *r *= scale);
+        }
         if !final_obs.is_empty() {
             let final_values = match &core_states {
                 None => terminal_values(&self.policy, &final_obs, &trunc_only)?,
@@ -277,7 +285,9 @@ mod tests {
                     sequence: i as u64,
                     ..Rollout::with_capacity(t, b, o, Default::default(), venv.action_space())
                 };
-                act.core.as_ref().unwrap().write_flat(&mut r.initial_core_state);
+                if let Some(core) = act.core.as_ref() {
+                    core.write_flat(&mut r.initial_core_state);
+                }
                 for _ in 0..t {
                     r.obs.extend_from_f32(venv.obs());
                     policy.act(venv.obs(), &mut rng, false, act).unwrap();
@@ -319,5 +329,63 @@ mod tests {
         wrong.initial_core_state.iter_mut().for_each(|x| *x = 0.5);
         let m = learner.learn(&[wrong], 0.0).unwrap();
         assert!(m.approx_kl.abs() > 1e-5, "{m:?}");
+    }
+
+    /// `reward_scale` multiplies the rewards before the truncation bootstrap, whose γ·V(x_final)
+    /// is already in the critic's units. With the critic's output layer set to a constant k,
+    /// V ≡ k and every V-trace target has a closed form, computed here in f64 from the
+    /// rollout's flags: v_s = c·r_s + γ·(k if truncated only, 0 if terminated, v_{s+1}
+    /// otherwise), v_T = k; the baseline loss is ½ mean (v_s − k)².
+    #[test]
+    fn reward_scale_multiplies_the_rewards_before_the_truncation_bootstrap() {
+        let spec = PolicySpec { hidden: vec![8], ..PolicySpec::new(4, Space::Discrete { n: 2 }) };
+        let (k, gamma) = (3.0f32, 0.99f64);
+        let mut venv = VecEnv::make("CartPole-v1", 3, 1, 1).unwrap();
+        let mut act = ActBatch::default();
+        let behaviour = ImpalaLearner::new(spec.clone(), ImpalaConfig::default(), 3).unwrap().policy;
+        let mut rollout = collect(&behaviour, &mut venv, &mut act, 1, 40).remove(0);
+        let (t, b) = (rollout.t, rollout.b);
+        assert!(
+            rollout.terminated.iter().filter(|&&d| d).count() >= 2,
+            "random play ends episodes in 40 steps"
+        );
+        assert!(!rollout.truncated.iter().any(|&d| d) && rollout.truncated_final_obs.is_empty());
+        // One mid-rollout step of environment 1 marked as a time-limit truncation, with its final
+        // observation (the step's next one: any observation serves).
+        let s_trunc = (0..t - 1).find(|&s| !rollout.terminated[s * b + 1]).unwrap();
+        rollout.truncated[s_trunc * b + 1] = true;
+        rollout
+            .truncated_final_obs
+            .extend_from_f32(&rollout.obs.to_f32(((s_trunc + 1) * b + 1) * 4..((s_trunc + 1) * b + 2) * 4));
+        for c in [1.0f64, 0.1, 7.5] {
+            let cfg = ImpalaConfig { reward_scale: c, gamma, ..ImpalaConfig::default() };
+            let mut learner = ImpalaLearner::new(spec.clone(), cfg, 3).unwrap();
+            let p = learner.policy.params();
+            let (w, bias) = (p.get("critic.1.weight").unwrap(), p.get("critic.1.bias").unwrap());
+            w.set(&w.zeros_like().unwrap()).unwrap();
+            bias.set(&(bias.ones_like().unwrap() * k as f64).unwrap()).unwrap();
+            let m = learner.learn(std::slice::from_ref(&rollout), 0.0).unwrap();
+            assert!((m.mean_rho - 1.0).abs() < 1e-5, "on-policy: {m:?}");
+            let mut sq = 0.0f64;
+            for e in 0..b {
+                let mut next = k as f64;
+                for s in (0..t).rev() {
+                    let i = s * b + e;
+                    let tail = match (rollout.terminated[i], rollout.truncated[i]) {
+                        (true, _) => 0.0,
+                        (false, true) => gamma * k as f64,
+                        (false, false) => gamma * next,
+                    };
+                    next = c * rollout.rewards[i] as f64 + tail;
+                    sq += (next - k as f64).powi(2);
+                }
+            }
+            let want = 0.5 * sq / (t * b) as f64;
+            assert!(
+                (m.baseline_loss - want).abs() <= 1e-4 * want.max(1.0),
+                "c = {c}: {} vs {want}",
+                m.baseline_loss
+            );
+        }
     }
 }

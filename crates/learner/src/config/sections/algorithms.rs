@@ -44,6 +44,13 @@ pub struct ImpalaConfig {
     pub rmsprop_alpha: f64,
     /// RMSProp's ε.
     pub rmsprop_eps: f64,
+    /// Every reward is multiplied by this before V-trace, so the critic learns returns in these
+    /// units (the episode returns reported are the environment's own). The critic's output
+    /// starts near 0 and Adam moves each weight by about `lr` per update, so a critic that must
+    /// reach 1/(1 − γ) = 100 (CartPole at γ = 0.99) lags its targets for its whole run: its
+    /// advantages are biased and noisy, and the solved policy drifts and falls back. Scaled
+    /// to about 10, it keeps up. `entropy_coef` is relative to the scaled advantages.
+    pub reward_scale: f64,
     /// Weight of the baseline (value) loss ½(v_s − V(x_s))² (paper: 0.5).
     pub baseline_coef: f64,
     /// Weight of the entropy bonus.
@@ -79,6 +86,7 @@ impl Default for ImpalaConfig {
             adam_eps: 1e-5,
             rmsprop_alpha: 0.99,
             rmsprop_eps: 0.01,
+            reward_scale: 1.0,
             baseline_coef: 0.5,
             entropy_coef: 0.01,
             max_grad_norm: 40.0,
@@ -101,6 +109,7 @@ impl ImpalaConfig {
         c.positive("adam_eps", self.adam_eps);
         c.range("rmsprop_alpha", self.rmsprop_alpha, 0.0..1.0);
         c.positive("rmsprop_eps", self.rmsprop_eps);
+        c.positive_finite("reward_scale", self.reward_scale);
         c.at_least_finite("baseline_coef", self.baseline_coef, 0.0);
         c.at_least_finite("entropy_coef", self.entropy_coef, 0.0);
         c.positive("max_grad_norm", self.max_grad_norm);
