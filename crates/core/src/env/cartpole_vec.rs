@@ -32,9 +32,9 @@
 //! both modes).
 
 use super::cartpole::{self, CartPole};
-use super::fork_join::{ForkJoin, SplitChooser};
+use super::fork_join::Splitter;
 use super::seeding::{EnvRng, Seeding};
-use super::vec_env::{Actions, EpisodeRecord, MIN_ENVS_PER_THREAD, VecEnvSnapshot};
+use super::vec_env::{Actions, EpisodeRecord, VecEnvSnapshot};
 use super::{ClassicEnv, Env, GymEnv, TimeLimit, VectorEnv, spec};
 use crate::{HerdError, Result, Space};
 
@@ -237,10 +237,9 @@ pub struct CartPoleVec {
     any_beyond: bool,
     /// The four-lane kernel runs on this CPU (AVX2 and FMA), and is not switched off.
     kernel: bool,
-    /// Workers for `threads > 1` (the calling thread steps the first part itself).
-    pool: Option<ForkJoin>,
-    /// Whether a step is split across the workers, from the measured speed of both.
-    split: SplitChooser,
+    /// Workers for `threads > 1` (the calling thread steps the first part itself), and
+    /// whether a step is split across them.
+    splitter: Splitter,
     observation_space: Space,
     action_space: Space,
 }
@@ -267,15 +266,10 @@ impl CartPoleVec {
         if threads == 0 {
             return Err(invalid("threads", "0".into(), "at least 1"));
         }
-        let pool =
-            match threads {
-                1 => None,
-                t => Some(ForkJoin::new(t - 1, "herd-vecenv").map_err(|e| {
-                    invalid("threads", format!("{t} ({e})"), "a thread count the OS can start")
-                })?),
-            };
+        let splitter = Splitter::new(threads, "herd-vecenv")
+            .map_err(|e| invalid("threads", format!("{threads} ({e})"), "a thread count the OS can start"))?;
         // Room for every environment of the largest part to end an episode at once.
-        let parts = pool.as_ref().map_or(0, ForkJoin::parts);
+        let parts = splitter.parts();
         let most = (0..parts).map(|p| part_range(n, parts, p).len()).max().unwrap_or(0);
         let probe = CartPole::new(0);
         let mut venv = Self {
@@ -303,8 +297,7 @@ impl CartPoleVec {
             part_completed: (0..parts).map(|_| PartList(Vec::with_capacity(most))).collect(),
             any_beyond: false,
             kernel: lanes::available(),
-            pool,
-            split: SplitChooser::new(),
+            splitter,
             observation_space: probe.observation_space(),
             action_space: probe.action_space(),
         };
@@ -349,31 +342,29 @@ impl CartPoleVec {
         let Actions::Discrete(actions) = actions else { unreachable!("validated against Discrete(2)") };
         let mode =
             Mode { kernel: self.kernel && !self.any_beyond, max_episode_steps: self.max_episode_steps };
-        let started = std::time::Instant::now();
-        let split = self.split.split();
-        match &self.pool {
-            Some(pool) if split && n >= MIN_ENVS_PER_THREAD * pool.parts() => {
-                let parts = pool.parts();
-                let (raw, lists) = (self.cols.raw(), RawLists(self.part_completed.as_mut_ptr()));
-                debug_assert_eq!(self.part_completed.len(), parts);
-                pool.run(&|part| {
-                    let std::ops::Range { start, end } = part_range(n, parts, part);
-                    // SAFETY: parts cover disjoint ranges within the columns and each has its
-                    // own list (`part < parts`), and `run` returns only when every part is
-                    // done, while `self.cols` and the lists stay mutably borrowed and unresized.
-                    let p = unsafe { raw.part(start, end, lists.get(part)) };
-                    p.step(&actions[start..end], mode);
-                });
-                self.completed.clear();
-                for list in &self.part_completed {
-                    self.completed.extend_from_slice(&list.0);
-                }
+        let (cols, completed, part_completed) =
+            (&mut self.cols, &mut self.completed, &mut self.part_completed);
+        self.splitter.step(n, |pool| {
+            let Some(pool) = pool else {
+                cols.whole(completed).step(actions, mode);
+                return;
+            };
+            let parts = pool.parts();
+            let (raw, lists) = (cols.raw(), RawLists(part_completed.as_mut_ptr()));
+            debug_assert_eq!(part_completed.len(), parts);
+            pool.run(&|part| {
+                let std::ops::Range { start, end } = part_range(n, parts, part);
+                // SAFETY: parts cover disjoint ranges within the columns and each has its own
+                // list (`part < parts`), and `run` returns only when every part is done, while
+                // the columns and the lists stay mutably borrowed and unresized.
+                let p = unsafe { raw.part(start, end, lists.get(part)) };
+                p.step(&actions[start..end], mode);
+            });
+            completed.clear();
+            for list in part_completed.iter() {
+                completed.extend_from_slice(&list.0);
             }
-            _ => self.cols.whole(&mut self.completed).step(actions, mode),
-        }
-        if self.pool.is_some() {
-            self.split.record(started.elapsed().as_secs_f64());
-        }
+        });
         if self.any_beyond {
             self.any_beyond = self.cols.beyond.iter().any(Option::is_some);
         }

@@ -1,6 +1,7 @@
 //! A tiny fork-join pool for [`crate::VecEnv`] and [`crate::env::CartPoleVec`]: persistent
-//! workers that wait for the next step by spinning briefly and then parking; and
-//! [`SplitChooser`], which decides from measured step times whether a step is split at all.
+//! workers that wait for the next step by spinning briefly and then parking;
+//! [`SplitChooser`], which decides from measured step times whether a step is split at all; and
+//! [`Splitter`], the pool and that decision together, which is what the vector envs hold.
 //!
 //! A vectorised step of 1024 CartPoles takes ~10–35 µs on one core, so the fork and the join
 //! must cost well under a microsecond to be worth splitting. rayon's pool parks idle workers at
@@ -17,6 +18,10 @@ use std::time::{Duration, Instant};
 
 /// How long an idle worker spins before it parks.
 const SPIN: Duration = Duration::from_micros(50);
+
+/// Fewer environments than this per part are all stepped on the calling thread: below it, the
+/// fork and join cost more than they save.
+pub(crate) const MIN_ENVS_PER_THREAD: usize = 64;
 
 /// A job: called once with each part index `0..parts`.
 type Job<'a> = dyn Fn(usize) + Sync + 'a;
@@ -238,6 +243,41 @@ impl SplitChooser {
     fn average_in(&mut self, split: bool, seconds: f64) {
         let a = &mut self.average[usize::from(split)];
         *a = if a.is_nan() { seconds } else { *a + WEIGHT * (seconds - *a) };
+    }
+}
+
+/// A vector env's workers and the choice to use them for a step: a [`ForkJoin`] pool of
+/// `threads − 1` workers (none for one thread), split into only where every part gets at least
+/// [`MIN_ENVS_PER_THREAD`] environments and the [`SplitChooser`] measures splitting faster.
+#[derive(Debug)]
+pub(crate) struct Splitter {
+    pool: Option<ForkJoin>,
+    chooser: SplitChooser,
+}
+
+impl Splitter {
+    /// `threads − 1` workers named `{name}-{i}`; `threads` is at least 1.
+    pub(crate) fn new(threads: usize, name: &str) -> std::io::Result<Self> {
+        let pool = if threads > 1 { Some(ForkJoin::new(threads - 1, name)?) } else { None };
+        Ok(Self { pool, chooser: SplitChooser::new() })
+    }
+
+    /// The parts a split step has: the workers and the calling thread; 0 without workers.
+    pub(crate) fn parts(&self) -> usize {
+        self.pool.as_ref().map_or(0, ForkJoin::parts)
+    }
+
+    /// Runs one vectorised step of `n` environments: `step(Some(pool))` to split it across
+    /// the pool (each of its [`ForkJoin::parts`] taking its own range), `step(None)` to take it
+    /// on the calling thread. Where both are possible the step is timed for the chooser.
+    pub(crate) fn step<R>(&mut self, n: usize, step: impl FnOnce(Option<&ForkJoin>) -> R) -> R {
+        let Some(pool) = self.pool.as_ref().filter(|p| n >= MIN_ENVS_PER_THREAD * p.parts()) else {
+            return step(None);
+        };
+        let started = Instant::now();
+        let out = step(self.chooser.split().then_some(pool));
+        self.chooser.record(started.elapsed().as_secs_f64());
+        out
     }
 }
 

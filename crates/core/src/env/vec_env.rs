@@ -20,13 +20,9 @@
 //! future (every environment's physics, step counter and random generator, the running episode
 //! returns, the current observations), so a deterministic run can resume exactly.
 
-use crate::env::fork_join::{ForkJoin, SplitChooser};
+use crate::env::fork_join::Splitter;
 use crate::env::{Action, Env, GymEnv, LANES, Seeding, make_seeded};
 use crate::{HerdError, Result, Space};
-
-/// Fewer environments than this per thread are all stepped on the calling thread: below it,
-/// the fork and join cost more than they save.
-pub(crate) const MIN_ENVS_PER_THREAD: usize = 64;
 
 /// Everything a [`VecEnv`] needs to continue exactly where it was (see [`VecEnv::snapshot`]).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -152,10 +148,9 @@ pub struct VecEnv<E: Env = GymEnv> {
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     completed: Vec<EpisodeRecord>,
-    /// Workers for `threads > 1` (the calling thread steps the first chunk itself).
-    pool: Option<ForkJoin>,
-    /// Whether a step is split across the workers, from the measured speed of both.
-    split: SplitChooser,
+    /// Workers for `threads > 1` (the calling thread steps the first chunk itself), and
+    /// whether a step is split across them.
+    splitter: Splitter,
     autoreset: AutoReset,
 }
 
@@ -204,16 +199,12 @@ impl<E: Env> VecEnv<E> {
             ));
         }
         let n = envs.len();
-        let pool = if threads > 1 {
-            Some(ForkJoin::new(threads - 1, "herd-vecenv").map_err(|e| HerdError::InvalidParameter {
-                op: "VecEnv::new",
-                name: "threads",
-                value: format!("{threads} ({e})"),
-                allowed: "a thread count the OS can start",
-            })?)
-        } else {
-            None
-        };
+        let splitter = Splitter::new(threads, "herd-vecenv").map_err(|e| HerdError::InvalidParameter {
+            op: "VecEnv::new",
+            name: "threads",
+            value: format!("{threads} ({e})"),
+            allowed: "a thread count the OS can start",
+        })?;
         let mut venv = Self {
             slots: envs
                 .into_iter()
@@ -235,8 +226,7 @@ impl<E: Env> VecEnv<E> {
             terminated: vec![false; n],
             truncated: vec![false; n],
             completed: Vec::with_capacity(n),
-            pool,
-            split: SplitChooser::new(),
+            splitter,
             autoreset: AutoReset::SameStep,
         };
         venv.reset(seed);
@@ -344,62 +334,40 @@ impl<E: Env> VecEnv<E> {
         let n = self.slots.len();
         self.validate(actions)?;
         let d = self.obs_dim;
-        let started = std::time::Instant::now();
-        let chunk_envs = match &self.pool {
-            Some(pool) if self.split.split() && n >= MIN_ENVS_PER_THREAD * pool.parts() => {
-                n.div_ceil(pool.parts())
-            }
-            _ => n,
-        };
         let act_dim = self.action_space.flat_dim();
         let next_step = self.autoreset == AutoReset::NextStep;
-        match &self.pool {
-            Some(pool) if chunk_envs < n => {
-                let chunk_envs = n.div_ceil(pool.parts());
-                let base = RawBuffers {
-                    slots: self.slots.as_mut_ptr(),
-                    obs: self.obs.as_mut_ptr(),
-                    final_obs: self.final_obs.as_mut_ptr(),
-                    rewards: self.rewards.as_mut_ptr(),
-                    terminated: self.terminated.as_mut_ptr(),
-                    truncated: self.truncated.as_mut_ptr(),
-                };
-                let first_error = std::sync::Mutex::new(None);
-                pool.run(&|part| {
-                    let start = (part * chunk_envs).min(n);
-                    let end = ((part + 1) * chunk_envs).min(n);
-                    // SAFETY: parts cover disjoint ranges of environments, and `run` returns
-                    // only when every part is done, while `self` stays mutably borrowed.
-                    let chunk = unsafe { base.chunk(start, end, d) };
-                    let part_actions = slice_actions(actions, start, act_dim);
-                    if let Err(e) = step_chunk(chunk, part_actions, d, act_dim, next_step)
-                        && let Ok(mut slot) = first_error.lock()
-                    {
-                        slot.get_or_insert(e);
-                    }
-                });
-                if let Some(e) = first_error.into_inner().ok().flatten() {
-                    return Err(e);
+        let (slots, obs, final_obs) = (&mut self.slots, &mut self.obs, &mut self.final_obs);
+        let (rewards, terminated, truncated) = (&mut self.rewards, &mut self.terminated, &mut self.truncated);
+        self.splitter.step(n, |pool| {
+            let Some(pool) = pool else {
+                let chunk = Chunk { slots, obs, final_obs, rewards, terminated, truncated };
+                return step_chunk(chunk, actions, d, act_dim, next_step);
+            };
+            let chunk_envs = n.div_ceil(pool.parts());
+            let base = RawBuffers {
+                slots: slots.as_mut_ptr(),
+                obs: obs.as_mut_ptr(),
+                final_obs: final_obs.as_mut_ptr(),
+                rewards: rewards.as_mut_ptr(),
+                terminated: terminated.as_mut_ptr(),
+                truncated: truncated.as_mut_ptr(),
+            };
+            let first_error = std::sync::Mutex::new(None);
+            pool.run(&|part| {
+                let start = (part * chunk_envs).min(n);
+                let end = ((part + 1) * chunk_envs).min(n);
+                // SAFETY: parts cover disjoint ranges of environments, and `run` returns only
+                // when every part is done, while the buffers stay mutably borrowed.
+                let chunk = unsafe { base.chunk(start, end, d) };
+                let part_actions = slice_actions(actions, start, act_dim);
+                if let Err(e) = step_chunk(chunk, part_actions, d, act_dim, next_step)
+                    && let Ok(mut slot) = first_error.lock()
+                {
+                    slot.get_or_insert(e);
                 }
-            }
-            _ => step_chunk(
-                Chunk {
-                    slots: &mut self.slots,
-                    obs: &mut self.obs,
-                    final_obs: &mut self.final_obs,
-                    rewards: &mut self.rewards,
-                    terminated: &mut self.terminated,
-                    truncated: &mut self.truncated,
-                },
-                actions,
-                d,
-                act_dim,
-                next_step,
-            )?,
-        }
-        if self.pool.is_some() {
-            self.split.record(started.elapsed().as_secs_f64());
-        }
+            });
+            first_error.into_inner().ok().flatten().map_or(Ok(()), Err)
+        })?;
         let slots = &self.slots;
         collect_completed(
             &self.terminated,
