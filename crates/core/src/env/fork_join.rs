@@ -314,6 +314,24 @@ mod tests {
             .count()
     }
 
+    /// Without workers, or below the floor of environments a part, a step always stays on the
+    /// calling thread and the chooser is not fed; above it the chooser decides, measuring the
+    /// split mode first.
+    #[test]
+    fn the_splitter_splits_only_with_workers_and_enough_environments() {
+        let mut one = Splitter::new(1, "test").unwrap();
+        assert_eq!(one.parts(), 0);
+        assert!((0..10).all(|_| one.step(1 << 20, |p| p.is_none())));
+        let mut two = Splitter::new(2, "test").unwrap();
+        assert_eq!(two.parts(), 2);
+        let below = 2 * MIN_ENVS_PER_THREAD - 1;
+        assert!((0..100).all(|_| two.step(below, |p| p.is_none())));
+        assert_eq!(two.chooser.probe, (PROBE_STEPS, true), "steps that cannot split are not timed");
+        let parts = two.step(2 * MIN_ENVS_PER_THREAD, |p| p.map(ForkJoin::parts));
+        assert_eq!(parts, Some(2), "the first measurements are of the split mode");
+        assert_eq!(two.chooser.probe, (PROBE_STEPS - 1, true));
+    }
+
     #[test]
     fn the_chooser_follows_the_faster_mode_and_keeps_probing_the_other() {
         let mut c = SplitChooser::new();
