@@ -32,7 +32,7 @@
 //! both modes).
 
 use super::cartpole::{self, CartPole};
-use super::fork_join::Splitter;
+use super::fork_join::{Splitter, part_range};
 use super::seeding::{EnvRng, Seeding};
 use super::vec_env::{Actions, EpisodeRecord, VecEnvSnapshot};
 use super::{ClassicEnv, Env, GymEnv, TimeLimit, VectorEnv, spec};
@@ -270,7 +270,7 @@ impl CartPoleVec {
             .map_err(|e| invalid("threads", format!("{threads} ({e})"), "a thread count the OS can start"))?;
         // Room for every environment of the largest part to end an episode at once.
         let parts = splitter.parts();
-        let most = (0..parts).map(|p| part_range(n, parts, p).len()).max().unwrap_or(0);
+        let most = (0..parts).map(|p| part_range(n, parts, p, PART_ALIGN).len()).max().unwrap_or(0);
         let probe = CartPole::new(0);
         let mut venv = Self {
             cols: Columns {
@@ -353,7 +353,7 @@ impl CartPoleVec {
             let (raw, lists) = (cols.raw(), RawLists(part_completed.as_mut_ptr()));
             debug_assert_eq!(part_completed.len(), parts);
             pool.run(&|part| {
-                let std::ops::Range { start, end } = part_range(n, parts, part);
+                let std::ops::Range { start, end } = part_range(n, parts, part, PART_ALIGN);
                 // SAFETY: parts cover disjoint ranges within the columns and each has its own
                 // list (`part < parts`), and `run` returns only when every part is done, while
                 // the columns and the lists stay mutably borrowed and unresized.
@@ -459,14 +459,6 @@ impl CartPoleVec {
         self.kernel = false;
         self
     }
-}
-
-/// The environments of part `part` of `parts`: whole blocks of [`PART_ALIGN`] spread evenly,
-/// the last part ending at `n`.
-fn part_range(n: usize, parts: usize, part: usize) -> std::ops::Range<usize> {
-    let blocks = n.div_ceil(PART_ALIGN);
-    let at = |p: usize| (p * blocks / parts * PART_ALIGN).min(n);
-    at(part)..at(part + 1)
 }
 
 /// How a step goes: the four-lane kernel or not, and the time limit.

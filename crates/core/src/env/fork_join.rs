@@ -246,6 +246,14 @@ impl SplitChooser {
     }
 }
 
+/// The environments of part `part` of `parts` of `0..n`: whole blocks of `align` spread evenly,
+/// the last part ending at `n`, so that no block a vector kernel steps together is cut.
+pub(crate) fn part_range(n: usize, parts: usize, part: usize, align: usize) -> std::ops::Range<usize> {
+    let blocks = n.div_ceil(align);
+    let at = |p: usize| (p * blocks / parts * align).min(n);
+    at(part)..at(part + 1)
+}
+
 /// A vector env's workers and the choice to use them for a step: a [`ForkJoin`] pool of
 /// `threads − 1` workers (none for one thread), split into only where every part gets at least
 /// [`MIN_ENVS_PER_THREAD`] environments and the [`SplitChooser`] measures splitting faster.

@@ -20,7 +20,7 @@
 //! future (every environment's physics, step counter and random generator, the running episode
 //! returns, the current observations), so a deterministic run can resume exactly.
 
-use crate::env::fork_join::Splitter;
+use crate::env::fork_join::{Splitter, part_range};
 use crate::env::{Action, Env, GymEnv, LANES, Seeding, make_seeded};
 use crate::{HerdError, Result, Space};
 
@@ -343,7 +343,7 @@ impl<E: Env> VecEnv<E> {
                 let chunk = Chunk { slots, obs, final_obs, rewards, terminated, truncated };
                 return step_chunk(chunk, actions, d, act_dim, next_step);
             };
-            let chunk_envs = n.div_ceil(pool.parts());
+            let parts = pool.parts();
             let base = RawBuffers {
                 slots: slots.as_mut_ptr(),
                 obs: obs.as_mut_ptr(),
@@ -354,8 +354,7 @@ impl<E: Env> VecEnv<E> {
             };
             let first_error = std::sync::Mutex::new(None);
             pool.run(&|part| {
-                let start = (part * chunk_envs).min(n);
-                let end = ((part + 1) * chunk_envs).min(n);
+                let std::ops::Range { start, end } = part_range(n, parts, part, LANES);
                 // SAFETY: parts cover disjoint ranges of environments, and `run` returns only
                 // when every part is done, while the buffers stay mutably borrowed.
                 let chunk = unsafe { base.chunk(start, end, d) };
