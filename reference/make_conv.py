@@ -21,10 +21,21 @@ tolerance is far above that rounding). Every tensor is stored as {"shape": [...]
 its little-endian row-major bytes}: the Nature and IMPALA torsos have ~70k and ~100k parameters,
 which as decimal JSON would make a file several times larger.
 
+It also writes `conv_layer_cases.json` (`--layers-out`): single layers as herd's kernels run
+them, channels-last (`[N, H, W, C]`), one case for every path the kernels take: each convolution
+geometry of the three torsos at its real size (84x84 Atari frames, MinAtar's 10x10), with and
+without the ReLU read on the input (`relu_input`: conv(relu(x)), the residual blocks) and applied
+to the output (`relu_output`), fields that cross the padding or the image's edge, batches whose
+rows span several of the kernel's chunks and thread groups, and IMPALA's max-pool (3x3, stride 2,
+padding 1) on odd and even sides. Each case holds x, weight, bias, grad_output, output and
+autograd's grad_x, grad_weight and grad_bias (the pool: x, grad_output, output, grad_x), computed
+in float64 from float32 inputs.
+
 Run from the repository root with a venv holding torch (the version used is recorded):
 
     python3 -m venv .peers-venv && .peers-venv/bin/pip install torch numpy
     .peers-venv/bin/python reference/make_conv.py [--seed 20261223] [--out reference/conv_cases.json]
+        [--layers-out reference/conv_layer_cases.json]
 """
 
 import argparse
@@ -138,11 +149,121 @@ def make_case(rng, kind, shape, layout, scale, batch, inputs):
     }
 
 
+# Single convolutions: (n, h, w, cin, cout, kernel, stride, padding, relu_input, relu_output, why)
+LAYER_CASES = [
+    (2, 10, 10, 4, 16, 3, 1, 0, False, True, "MinAtar's layer on Breakout's 10x10x4"),
+    (1, 84, 84, 4, 32, 8, 4, 0, False, True, "Nature CNN layer 1 on 84x84x4"),
+    (1, 20, 20, 32, 64, 4, 2, 0, False, True, "Nature CNN layer 2"),
+    (2, 9, 9, 64, 64, 3, 1, 0, False, True, "Nature CNN layer 3"),
+    (1, 36, 36, 4, 16, 3, 1, 1, False, False, "IMPALA stage 1 conv (its rows span two chunks)"),
+    (1, 24, 24, 16, 16, 3, 1, 1, True, False, "IMPALA stage 1 residual conv"),
+    (1, 22, 22, 16, 32, 3, 1, 1, False, False, "IMPALA stage 2 conv"),
+    (1, 21, 21, 32, 32, 3, 1, 1, True, False, "IMPALA stage 2 residual conv"),
+    (5, 11, 11, 32, 32, 3, 1, 1, True, False, "IMPALA stage 3 residual conv (thread groups)"),
+    (3, 7, 5, 3, 8, 3, 2, 1, True, True, "stride and padding together, odd sides"),
+    (2, 4, 6, 2, 5, 5, 1, 2, False, False, "a field wider than the image's rest"),
+    (40, 6, 6, 8, 8, 3, 1, 1, True, True, "many small images: groups of several images"),
+]
+
+# Max-pools: (n, h, w, c, kernel, stride, padding)
+POOL_CASES = [
+    (1, 22, 21, 16, 3, 2, 1),
+    (2, 21, 21, 32, 3, 2, 1),
+    (1, 8, 9, 3, 3, 2, 1),
+    (3, 1, 1, 2, 3, 2, 1),
+]
+
+
+def make_layer_case(rng, n, h, w, cin, cout, k, stride, pad, relu_in, relu_out, why):
+    x = rng.standard_normal((n, h, w, cin)).astype(np.float32)
+    wt = (rng.standard_normal((cout, cin, k, k)) * np.sqrt(2.0 / (cin * k * k))).astype(np.float32)
+    b = (rng.standard_normal(cout) * 0.1).astype(np.float32)
+    xt = torch.from_numpy(x.astype(np.float64)).requires_grad_(True)
+    wtt = torch.from_numpy(wt.astype(np.float64)).requires_grad_(True)
+    bt = torch.from_numpy(b.astype(np.float64)).requires_grad_(True)
+    inp = xt.permute(0, 3, 1, 2)
+    if relu_in:
+        inp = F.relu(inp)
+    y = F.conv2d(inp, wtt, bt, stride=stride, padding=pad)
+    if relu_out:
+        y = F.relu(y)
+    y = y.permute(0, 2, 3, 1)
+    g = rng.standard_normal(tuple(y.shape)).astype(np.float32)
+    (y * torch.from_numpy(g.astype(np.float64))).sum().backward()
+    return {
+        "op": "conv2d",
+        "why": why,
+        "stride": stride,
+        "padding": pad,
+        "relu_input": relu_in,
+        "relu_output": relu_out,
+        "x": enc(x, "f32"),
+        "weight": enc(wt, "f32"),
+        "bias": enc(b, "f32"),
+        "grad_output": enc(g, "f32"),
+        "output": enc(y.detach().numpy(), "f32"),
+        "grad_x": enc(xt.grad.numpy(), "f32"),
+        "grad_weight": enc(wtt.grad.numpy(), "f32"),
+        "grad_bias": enc(bt.grad.numpy(), "f32"),
+    }
+
+
+def make_pool_case(rng, n, h, w, c, k, stride, pad):
+    # Distinct values: PyTorch's gradient goes to the first maximum of a window, herd's too, but
+    # ties would make the case test the tie rule rather than the pool.
+    x = rng.permutation(n * h * w * c).reshape(n, h, w, c).astype(np.float32) / (n * h * w * c) - 0.5
+    xt = torch.from_numpy(x.astype(np.float64)).requires_grad_(True)
+    y = F.max_pool2d(xt.permute(0, 3, 1, 2), kernel_size=k, stride=stride, padding=pad).permute(0, 2, 3, 1)
+    g = rng.standard_normal(tuple(y.shape)).astype(np.float32)
+    (y * torch.from_numpy(g.astype(np.float64))).sum().backward()
+    return {
+        "op": "max_pool2d",
+        "kernel": k,
+        "stride": stride,
+        "padding": pad,
+        "x": enc(x, "f32"),
+        "grad_output": enc(g, "f32"),
+        "output": enc(y.detach().numpy(), "f32"),
+        "grad_x": enc(xt.grad.numpy(), "f32"),
+    }
+
+
+def versions():
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "platform": platform.platform(),
+    }
+
+
+def write_layers(seed, path):
+    cases = []
+    for i, spec in enumerate(LAYER_CASES):
+        cases.append(make_layer_case(np.random.default_rng([seed, 100 + i]), *spec))
+    for i, spec in enumerate(POOL_CASES):
+        cases.append(make_pool_case(np.random.default_rng([seed, 200 + i]), *spec))
+    doc = {
+        "description": "single layers of herd's convolutional torsos, channels-last ([N, H, W, C]), in PyTorch "
+        "float64: conv2d (weight [out, in, k, k], optional ReLU on input and output) and max_pool2d; outputs "
+        "and autograd gradients of sum(grad_output * output); see reference/make_conv.py",
+        "generator": {"script": "reference/make_conv.py", "seed": seed},
+        "versions": versions(),
+        "cases": cases,
+    }
+    with open(path, "w") as f:
+        json.dump(doc, f, indent=1)
+        f.write("\n")
+    print(f"wrote {len(cases)} cases to {path}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=20261223)
     ap.add_argument("--out", default="reference/conv_cases.json")
+    ap.add_argument("--layers-out", default="reference/conv_layer_cases.json")
     args = ap.parse_args()
+    write_layers(args.seed, args.layers_out)
     cases = []
     for i, spec in enumerate(CASES):
         rng = np.random.default_rng([args.seed, i])

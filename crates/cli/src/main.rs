@@ -121,6 +121,10 @@ enum Command {
         /// skipped on a GPU).
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// policy: run only these groups of rows (comma-separated): mlp, lstm, minatar,
+        /// nature, impala_resnet (default: all; the ceiling row is always measured).
+        #[arg(long, value_delimiter = ',', value_name = "GROUPS")]
+        only: Vec<String>,
     },
     /// The environments this build can step, and checks of one (`list`, `check`).
     #[command(subcommand)]
@@ -182,6 +186,7 @@ fn run(command: Command) -> Result<()> {
             intake_config,
             intake_seconds,
             device,
+            only,
         } => {
             let learning = bench::learning::LearningOptions { seeds, presets, keep_runs, configs_dir };
             let trainers = match intake_trainer.as_str() {
@@ -194,7 +199,7 @@ fn run(command: Command) -> Result<()> {
                 config: intake_config,
                 seconds: intake_seconds,
             };
-            let opts = BenchOptions { repeat_seconds, repeats, json, learning, intake, device };
+            let opts = BenchOptions { repeat_seconds, repeats, json, learning, intake, device, only };
             let suites: &[&str] =
                 if suite == "all" { &["envs", "advantage", "policy", "e2e"] } else { &[suite.as_str()] };
             for s in suites {

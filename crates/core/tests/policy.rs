@@ -442,29 +442,8 @@ fn recurrent_policy_files_round_trip_and_refuse_another_core() {
     assert!(!header.contains("recurrent"), "{header}");
 }
 
-/// A tensor of `conv_cases.json`: `{"shape", "f32"|"f64": base64 of little-endian bytes}`.
-fn b64_tensor(v: &serde_json::Value) -> (Vec<usize>, Vec<f64>) {
-    use base64::Engine;
-    let shape: Vec<usize> =
-        v["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
-    let (key, width) = if v.get("f32").is_some() { ("f32", 4) } else { ("f64", 8) };
-    let bytes = base64::engine::general_purpose::STANDARD.decode(v[key].as_str().unwrap()).unwrap();
-    let data: Vec<f64> = bytes
-        .chunks_exact(width)
-        .map(|c| {
-            if width == 4 {
-                f64::from(f32::from_le_bytes(c.try_into().unwrap()))
-            } else {
-                f64::from_le_bytes(c.try_into().unwrap())
-            }
-        })
-        .collect();
-    assert_eq!(data.len(), shape.iter().product::<usize>(), "tensor of shape {shape:?}");
-    (shape, data)
-}
-
 fn f32_tensor(v: &serde_json::Value) -> Tensor {
-    let (shape, data) = b64_tensor(v);
+    let (shape, data) = common::b64_tensor(v);
     Tensor::from_vec(data.into_iter().map(|x| x as f32).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
 }
 
@@ -515,10 +494,17 @@ fn conv_torsos_match_pytorch_values_and_gradients() {
                 }
             }
         };
-        check("output", values(&out), b64_tensor(&c["output"]).1, 1e-4, 1e-4, &mut worst_value);
+        check("output", values(&out), common::b64_tensor(&c["output"]).1, 1e-4, 1e-4, &mut worst_value);
         for (name, v) in params.iter() {
             let got = grads.get(v.as_tensor()).map(values).unwrap_or_default();
-            check(&format!("grad {name}"), got, b64_tensor(&c["grads"][name]).1, 2e-4, 5e-4, &mut worst_grad);
+            check(
+                &format!("grad {name}"),
+                got,
+                common::b64_tensor(&c["grads"][name]).1,
+                2e-4,
+                5e-4,
+                &mut worst_grad,
+            );
         }
     }
     assert_eq!(

@@ -33,6 +33,16 @@ pub(crate) struct BenchOptions {
     pub intake: super::intake::IntakeOptions,
     /// The `policy` suite's device (`learner.device`'s names).
     pub device: String,
+    /// The `policy` suite's groups of rows to run (`mlp`, `lstm`, `minatar`, `nature`,
+    /// `impala_resnet`); empty: all.
+    pub only: Vec<String>,
+}
+
+impl BenchOptions {
+    /// Whether the `policy` suite runs the rows of `group`.
+    fn runs(&self, group: &str) -> bool {
+        self.only.is_empty() || self.only.iter().any(|g| g == group)
+    }
 }
 
 /// One result.
@@ -341,6 +351,66 @@ fn bench_advantage(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> R
     Ok(())
 }
 
+/// GFLOP/s of `macs` multiply-adds (two FLOPs each) done in `seconds`.
+fn gflops(macs: f64, seconds: f64) -> f64 {
+    2.0 * macs / seconds / 1e9
+}
+
+/// The machine's ceiling for the rows of the `policy` suite: a 2048 × 2048 × 2048 f32 matrix
+/// product on one thread through Candle (the `gemm` crate, as herd's own products), in GFLOP/s.
+fn bench_ceiling(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<f64> {
+    let n = 2048usize;
+    let a = Tensor::from_vec(
+        (0..n * n).map(|i| (i % 17) as f32 * 0.01).collect::<Vec<f32>>(),
+        (n, n),
+        &Device::Cpu,
+    )?;
+    let b = Tensor::from_vec(
+        (0..n * n).map(|i| (i % 13) as f32 * 0.01).collect::<Vec<f32>>(),
+        (n, n),
+        &Device::Cpu,
+    )?;
+    let (sec, lo, hi) = time_per_call(opts, || {
+        a.matmul(&b)?;
+        Ok(())
+    })?;
+    let macs = (n * n * n) as f64;
+    let peak = gflops(macs, sec);
+    emit(Measurement {
+        suite: "policy",
+        name: "ceiling: f32 gemm 2048³".into(),
+        params: json!({"threads": candle_core::utils::get_num_threads(), "gflop_s": round1(peak)}),
+        value: peak,
+        min: gflops(macs, hi),
+        max: gflops(macs, lo),
+        unit: "GFLOP/s",
+        repeats: opts.repeats,
+    });
+    Ok(peak)
+}
+
+fn round1(x: f64) -> f64 {
+    (x * 10.0).round() / 10.0
+}
+
+/// A row's `gflop_s` and `of_ceiling` (its GFLOP/s as a fraction of [`bench_ceiling`]'s).
+fn rate(macs: f64, seconds: f64, ceiling: f64) -> (f64, f64) {
+    let g = gflops(macs, seconds);
+    (round1(g), (g / ceiling * 1000.0).round() / 1000.0)
+}
+
+/// Multiply-adds of one forward pass of an MLP over `input` features: its hidden layers (two
+/// copies for a separate actor and critic) and heads of `heads` outputs in all.
+fn mlp_macs(input: usize, hidden: &[usize], heads: usize, copies: usize) -> usize {
+    let mut prev = input;
+    let mut macs = 0;
+    for &h in hidden {
+        macs += prev * h;
+        prev = h;
+    }
+    macs * copies + prev * heads
+}
+
 /// Forward passes and train steps of CleanRL's 64×64 actor-critic on CartPole shapes.
 fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
     let device = herd_learner::config::device::open(&opts.device)?;
@@ -356,16 +426,20 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
     let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
     let matmul_threads = herd_core::policy::matmul_threads();
     let pool_threads = rayon::current_num_threads();
-    for (label, p) in [("separate", &policy), ("shared", &shared)] {
+    let ceiling = bench_ceiling(opts, emit)?;
+    let mlp_rows = if opts.runs("mlp") { vec![("separate", &policy), ("shared", &shared)] } else { vec![] };
+    for (label, p) in mlp_rows {
+        let macs = mlp_macs(4, &[64, 64], 3, if label == "separate" { 2 } else { 1 }) as f64;
         for b in [1usize, 16, 256, 1024] {
             let obs: Vec<f32> = (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
             let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
             let mut out = ActBatch::default();
             let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
+            let (g, of) = rate(macs * b as f64, sec, ceiling);
             emit(Measurement {
                 suite: "policy",
                 name: "act (forward + sample)".into(),
-                params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device}),
+                params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": label, "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device, "gflop_s": g, "of_ceiling": of}),
                 value: sec * 1e6,
                 min: lo * 1e6,
                 max: hi * 1e6,
@@ -374,7 +448,8 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             });
         }
     }
-    for b in [256usize, 512, 2048] {
+    let mlp_batches: &[usize] = if opts.runs("mlp") { &[256, 512, 2048] } else { &[] };
+    for &b in mlp_batches {
         let p = ActorCritic::new_on(spec.clone(), 0, dev)?;
         let mut opt = Optimizer::new(OptimizerKind::adam(), p.params())?;
         let obs = Tensor::from_vec(
@@ -389,10 +464,12 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
             let out = p.forward(&obs)?;
             impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
         })?;
+        // A train step is counted as three forward passes (the backward pass two).
+        let (g, of) = rate(3.0 * mlp_macs(4, &[64, 64], 3, 2) as f64 * b as f64, sec, ceiling);
         emit(Measurement {
             suite: "policy",
             name: "train step (loss+backward+adam)".into(),
-            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device}),
+            params: json!({"batch": b, "mlp": "4-64-64-(2+1)", "torso": "separate", "matmul_threads": matmul_threads, "pool_threads": pool_threads, "device": opts.device, "gflop_s": g, "of_ceiling": of}),
             value: sec * 1e6,
             min: lo * 1e6,
             max: hi * 1e6,
@@ -404,8 +481,10 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
         // The LSTM and convolutional policies' fused ops have CPU kernels only.
         return Ok(());
     }
-    bench_recurrent(opts, emit)?;
-    bench_conv(opts, emit)
+    if opts.runs("lstm") {
+        bench_recurrent(opts, ceiling, emit)?;
+    }
+    bench_conv(opts, ceiling, emit)
 }
 
 /// The three convolutional torsos with 128- (MinAtar) or 256-unit (Atari) layers after them and
@@ -414,7 +493,7 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
 /// Atari frames (CHW bytes, scaled by 1/255). Acting at batch 1, 64 and 256 and one train step
 /// (IMPALA loss shape, backward, Adam) at batch 256, on byte observations as the learner holds
 /// them.
-fn bench_conv(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
+fn bench_conv(opts: &BenchOptions, ceiling: f64, emit: &mut impl FnMut(Measurement)) -> Result<()> {
     use herd_core::observations::Observations;
     use herd_core::policy::{Activation, ConvKind, ConvSpec, ImageLayout};
     let cases = [
@@ -423,6 +502,9 @@ fn bench_conv(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
         ("impala_resnet", ConvKind::ImpalaResnet, vec![4, 84, 84], ImageLayout::Chw, 1.0 / 255.0, 256, 6),
     ];
     for (label, kind, shape, layout, scale, hidden, n_actions) in cases {
+        if !opts.runs(label) {
+            continue;
+        }
         let dim: usize = shape.iter().product();
         let spec = PolicySpec {
             hidden: vec![hidden],
@@ -431,6 +513,9 @@ fn bench_conv(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
             conv: Some(ConvSpec { kind, shape: shape.clone(), layout, scale }),
             ..PolicySpec::new(dim, Space::Discrete { n: n_actions })
         };
+        let conv = spec.conv.as_ref().map(|c| c.macs().and_then(|m| Ok((m, c.features()?)))).transpose()?;
+        let (conv_macs, features) = conv.unwrap_or((0, dim));
+        let macs = (conv_macs + mlp_macs(features, &[hidden], n_actions + 1, 1)) as f64;
         let p = ActorCritic::new(spec, 0)?;
         let cell = |i: usize| if scale == 1.0 { (i * 7 % 5 == 0) as u8 } else { (i * 37 % 251) as u8 };
         for b in [1usize, 64, 256] {
@@ -438,10 +523,11 @@ fn bench_conv(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
             let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
             let mut out = ActBatch::default();
             let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
+            let (g, of) = rate(macs * b as f64, sec, ceiling);
             emit(Measurement {
                 suite: "policy",
                 name: "act (forward + sample)".into(),
-                params: json!({"batch": b, "conv": label, "shape": shape, "hidden": hidden, "matmul_threads": 1}),
+                params: json!({"batch": b, "conv": label, "shape": shape, "hidden": hidden, "matmul_threads": 1, "gflop_s": g, "of_ceiling": of}),
                 value: sec * 1e6,
                 min: lo * 1e6,
                 max: hi * 1e6,
@@ -464,10 +550,11 @@ fn bench_conv(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result
             let out = p.forward(&obs)?;
             impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
         })?;
+        let (g, of) = rate(3.0 * macs * b as f64, sec, ceiling);
         emit(Measurement {
             suite: "policy",
             name: "train step (loss+backward+adam)".into(),
-            params: json!({"batch": b, "conv": label, "shape": shape, "hidden": hidden, "matmul_threads": 1}),
+            params: json!({"batch": b, "conv": label, "shape": shape, "hidden": hidden, "matmul_threads": 1, "gflop_s": g, "of_ceiling": of}),
             value: sec * 1e6,
             min: lo * 1e6,
             max: hi * 1e6,
@@ -503,7 +590,7 @@ fn impala_shaped_step(
 /// step at batch 1, 16 and 256 (the core advanced once), and a train step over B = 256
 /// sequences of T = 32 (the unroll with its state resets, the IMPALA loss shape, backward
 /// through time, Adam).
-fn bench_recurrent(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Result<()> {
+fn bench_recurrent(opts: &BenchOptions, ceiling: f64, emit: &mut impl FnMut(Measurement)) -> Result<()> {
     use herd_core::policy::{CoreState, RecurrentKind, RecurrentSpec};
     for hd in [64usize, 128] {
         let spec = PolicySpec {
@@ -513,15 +600,18 @@ fn bench_recurrent(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> R
         };
         let p = ActorCritic::new(spec, 0)?;
         let arch = format!("4-lstm{hd}-(2+1)");
+        // Per step: the input and recurrent products of the four gates, and the heads.
+        let macs = (4 * hd * (4 + hd) + hd * 3) as f64;
         for b in [1usize, 16, 256] {
             let obs: Vec<f32> = (0..b * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect();
             let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
             let mut out = ActBatch::default();
             let (sec, lo, hi) = time_per_call(opts, || Ok(p.act(&obs, &mut rng, false, &mut out)?))?;
+            let (g, of) = rate(macs * b as f64, sec, ceiling);
             emit(Measurement {
                 suite: "policy",
                 name: "act (forward + sample)".into(),
-                params: json!({"batch": b, "mlp": arch, "torso": "lstm", "matmul_threads": 1}),
+                params: json!({"batch": b, "mlp": arch, "torso": "lstm", "matmul_threads": 1, "gflop_s": g, "of_ceiling": of}),
                 value: sec * 1e6,
                 min: lo * 1e6,
                 max: hi * 1e6,
@@ -548,10 +638,11 @@ fn bench_recurrent(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> R
             let out = p.forward_sequence(&obs, &initial, &starts)?;
             impala_shaped_step(&p, &mut opt, &out.head, out.value, &actions, &adv, &target)
         })?;
+        let (g, of) = rate(3.0 * macs * n as f64, sec, ceiling);
         emit(Measurement {
             suite: "policy",
             name: "train step (unroll+loss+backward+adam)".into(),
-            params: json!({"batch": b, "T": t, "mlp": arch, "torso": "lstm", "matmul_threads": 1}),
+            params: json!({"batch": b, "T": t, "mlp": arch, "torso": "lstm", "matmul_threads": 1, "gflop_s": g, "of_ceiling": of}),
             value: sec * 1e6,
             min: lo * 1e6,
             max: hi * 1e6,

@@ -16,23 +16,24 @@
 //!
 //! The torso reads rows of the flattened observation as laid out by the environment
 //! ([`ImageLayout`]: MinAtar and Gymnasium's Atari frames are height × width × channels, a
-//! frame stack channels × height × width), multiplies them by [`ConvSpec::scale`] (1/255 for
-//! byte frames) and works in Candle's `[B, C, H, W]`. It returns `[B, features]`, flattened
-//! channel-major as PyTorch's `nn.Flatten` does.
+//! frame stack channels × height × width), turns them into channels-last `[B, H, W, C]` f32
+//! multiplied by [`ConvSpec::scale`] (1/255 for byte frames) in one pass, and works
+//! channels-last from there: every convolution is [`super::conv2d`]'s fused op (im2col into
+//! one product per chunk of rows, forward and backward, with the ReLU before or after it read
+//! or applied in the same pass), the padded, overlapping max-pool is [`MaxPool2d`]'s. It
+//! returns `[B, features]`, flattened channel-major as PyTorch's `nn.Flatten` does on
+//! `[B, C, H, W]`, so the MLP after it and the policy files are those of the PyTorch layout.
 //!
 //! Weights are orthogonal with gain √2 over each filter bank viewed as `[out, in·k·k]`, biases
-//! zero (CleanRL's `layer_init`). The first convolution, whose input is the observation (no
-//! gradient flows into it), is one im2col gather straight from the row as laid out and one
-//! matmul (`Conv::forward_unfolded`: several times faster than Candle's direct CPU `conv2d`
-//! and its backward pass on a learner's batches); the later ones are Candle's `conv2d` and its
-//! backward pass; the padded, overlapping max-pool, whose backward pass Candle does not have, is
-//! [`MaxPool2d`], a custom op with both passes.
+//! zero (CleanRL's `layer_init`).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::conv2d::{Conv2dParams, conv2d_nhwc};
 use super::init::orthogonal;
+pub use super::max_pool::MaxPool2d;
 use super::params::ParamStore;
 use crate::{HerdError, Result};
 
@@ -165,6 +166,35 @@ impl ConvSpec {
         }
     }
 
+    /// Multiply-adds of the torso's convolutions for one observation (a FLOP count is twice
+    /// this): what `herd bench policy` divides its times by.
+    pub fn macs(&self) -> Result<usize> {
+        self.features()?;
+        let (mut cin, mut h, mut w) = self.chw()?;
+        // One convolution at the current size: its multiply-adds; moves to its output.
+        let conv = |cin: &mut usize, h: &mut usize, w: &mut usize, g: Geometry| -> usize {
+            let (oh, ow) = (out_size(*h, g).unwrap_or(0), out_size(*w, g).unwrap_or(0));
+            let macs = oh * ow * g.0 * *cin * g.1 * g.1;
+            (*cin, *h, *w) = (g.0, oh, ow);
+            macs
+        };
+        Ok(match self.kind {
+            ConvKind::Minatar => conv(&mut cin, &mut h, &mut w, (16, 3, 1, 0)),
+            ConvKind::Nature => NATURE.into_iter().map(|g| conv(&mut cin, &mut h, &mut w, g)).sum(),
+            ConvKind::ImpalaResnet => {
+                let mut total = 0;
+                for c in IMPALA_CHANNELS {
+                    total += conv(&mut cin, &mut h, &mut w, (c, 3, 1, 1));
+                    (h, w) = (h.div_ceil(2), w.div_ceil(2));
+                    for _ in 0..4 {
+                        total += conv(&mut cin, &mut h, &mut w, (c, 3, 1, 1));
+                    }
+                }
+                total
+            }
+        })
+    }
+
     /// Checks the spec against an observation length.
     pub fn validate(&self, obs_dim: usize) -> Result<()> {
         self.features()?;
@@ -182,7 +212,8 @@ impl ConvSpec {
     }
 }
 
-/// One convolution layer (weights `[out, in, k, k]`, bias `[out]`).
+/// One convolution layer (weights `[out, in, k, k]`, bias `[out]`) over channels-last
+/// activations ([`super::conv2d`]).
 #[derive(Debug, Clone)]
 struct Conv {
     weight: Tensor,
@@ -209,124 +240,81 @@ impl Conv {
         Ok(Self { weight, bias, stride, padding })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-        let cout = self.bias.dim(0)?;
-        Ok(y.broadcast_add(&self.bias.reshape((1, cout, 1, 1))?)?)
-    }
-
-    /// The same convolution on rows that are observations (no gradient flows into them) as one
-    /// gather and one matmul: `cols = rows[:, unfold]` is `[B, P·K]` (every output position's
-    /// receptive field, K = C·k·k in the weights' `(in, ky, kx)` order), then
-    /// `cols·Wᵀ + b` → `[B, out, OH, OW]`. Candle's direct `conv2d` and its kernel-gradient
-    /// convolution cost several times more on the batch shapes a learner trains (the profile
-    /// in BENCHMARKS.md); the matmul's backward is two more matmuls.
-    fn forward_unfolded(&self, rows: &Tensor, unfold: &Unfold) -> Result<Tensor> {
-        let b = rows.dim(0)?;
-        let (cout, k) = (self.weight.dim(0)?, unfold.k);
-        let cols = rows.apply_op1_no_bwd(&unfold.op)?.reshape((b * unfold.positions, k))?;
-        let w = self.weight.reshape((cout, k))?;
-        let y = cols.matmul(&w.t()?)?.broadcast_add(&self.bias)?;
-        Ok(y.reshape((b, unfold.positions, cout))?
-            .transpose(1, 2)?
-            .reshape((b, cout, unfold.oh, unfold.ow))?)
+    /// `relu?(conv(relu?(x)) + b)` on `[B, H, W, C]`.
+    fn forward(&self, x: &Tensor, relu_input: bool, relu_output: bool) -> Result<Tensor> {
+        let p = Conv2dParams { stride: self.stride, padding: self.padding, relu_input, relu_output };
+        conv2d_nhwc(x, &self.weight, &self.bias, p)
     }
 }
 
-/// The gather that unfolds a flattened observation row into the receptive fields of a
-/// convolution's output positions (`im2col`), for [`Conv::forward_unfolded`].
-#[derive(Debug, Clone)]
-struct Unfold {
-    op: Im2Col,
-    positions: usize,
-    k: usize,
-    oh: usize,
-    ow: usize,
-}
-
-/// `out[r, j] = scale · rows[r, index[j]]` (0 where `index[j]` is the row width: padding),
-/// from f32 or byte rows to f32: the first layer's im2col, the byte-to-float conversion and the
-/// input scale in one pass. Forward only: its input is an observation, never a parameter.
-#[derive(Debug, Clone)]
-struct Im2Col {
-    index: std::sync::Arc<[u32]>,
-    width: usize,
+/// `out = scale · rows` as `[B, H, W, C]` f32, from f32 or byte rows laid out HWC or CHW: the
+/// byte-to-float conversion, the input scale and the layout change in one pass. Forward only:
+/// its input is an observation, never a parameter.
+#[derive(Debug, Clone, Copy)]
+struct ImageInput {
+    chw: (usize, usize, usize),
+    /// The rows are channels × height × width (else height × width × channels).
+    planar: bool,
     scale: f32,
 }
 
-impl Im2Col {
-    fn gather<T: Copy>(&self, x: &[T], to_f32: impl Fn(T) -> f32) -> Vec<f32> {
-        let rows = x.len() / self.width;
-        let mut out = Vec::with_capacity(rows * self.index.len());
-        for row in x.chunks_exact(self.width) {
-            out.extend(
-                self.index.iter().map(|&i| row.get(i as usize).map_or(0.0, |&v| to_f32(v) * self.scale)),
-            );
+impl ImageInput {
+    fn convert<T: Copy>(&self, x: &[T], to_f32: impl Fn(T) -> f32) -> Vec<f32> {
+        let (c, h, w) = self.chw;
+        let s = self.scale;
+        if !self.planar {
+            return x.iter().map(|&v| to_f32(v) * s).collect();
+        }
+        let mut out = vec![0.0f32; x.len()];
+        for (src, dst) in x.chunks_exact(c * h * w).zip(out.chunks_exact_mut(c * h * w)) {
+            for (ch, plane) in src.chunks_exact(h * w).enumerate() {
+                for (i, &v) in plane.iter().enumerate() {
+                    dst[i * c + ch] = to_f32(v) * s;
+                }
+            }
         }
         out
     }
 }
 
-impl CustomOp1 for Im2Col {
+impl CustomOp1 for ImageInput {
     fn name(&self) -> &'static str {
-        "herd-im2col"
+        "herd-image-input"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (rows, width) = layout.shape().dims2()?;
-        if width != self.width {
-            candle_core::bail!("herd-im2col: rows of {width}, the torso reads {}", self.width)
+        let (c, h, w) = self.chw;
+        if width != c * h * w {
+            candle_core::bail!("herd-image-input: rows of {width}, the torso reads {}", c * h * w)
         }
         let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("herd-im2col: the observation rows must be contiguous")
+            candle_core::bail!("herd-image-input: the observation rows must be contiguous")
         };
         let out = match storage {
-            CpuStorage::F32(x) => self.gather(&x[start..end], |v| v),
-            CpuStorage::U8(x) => self.gather(&x[start..end], f32::from),
-            _ => candle_core::bail!("herd-im2col: observations are f32 or u8"),
+            CpuStorage::F32(x) => self.convert(&x[start..end], |v| v),
+            CpuStorage::U8(x) => self.convert(&x[start..end], f32::from),
+            _ => candle_core::bail!("herd-image-input: observations are f32 or u8"),
         };
-        Ok((CpuStorage::F32(out), Shape::from_dims(&[rows, self.index.len()])))
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[rows, h, w, c])))
     }
 }
 
-impl Unfold {
-    fn new(
-        spec: &ConvSpec,
-        (c, h, w): (usize, usize, usize),
-        (_, ks, stride, pad): Geometry,
-    ) -> Result<Self> {
-        let (oh, ow) = ((h + 2 * pad - ks) / stride + 1, (w + 2 * pad - ks) / stride + 1);
-        let hwc = spec.shape.len() == 3 && spec.layout == ImageLayout::Hwc;
-        let zero = (c * h * w) as u32;
-        let mut index = Vec::with_capacity(oh * ow * c * ks * ks);
-        for oy in 0..oh {
-            for ox in 0..ow {
-                for ch in 0..c {
-                    for ky in 0..ks {
-                        for kx in 0..ks {
-                            let (y, x) = (
-                                (oy * stride + ky) as isize - pad as isize,
-                                (ox * stride + kx) as isize - pad as isize,
-                            );
-                            if y < 0 || x < 0 || y >= h as isize || x >= w as isize {
-                                index.push(zero);
-                            } else {
-                                let (y, x) = (y as usize, x as usize);
-                                index.push(
-                                    if hwc { (y * w + x) * c + ch } else { (ch * h + y) * w + x } as u32
-                                );
-                            }
-                        }
-                    }
-                }
-            }
+impl ImageInput {
+    /// `[B, H, W, C]` f32 of `obs` `[B, obs_dim]`: this op on the CPU, Candle's generic ops
+    /// elsewhere.
+    fn forward(&self, obs: &Tensor) -> Result<Tensor> {
+        let obs = obs.contiguous()?;
+        if obs.device().is_cpu() {
+            return Ok(obs.apply_op1_no_bwd(self)?);
         }
-        Ok(Self {
-            op: Im2Col { index: index.into(), width: c * h * w, scale: spec.scale },
-            positions: oh * ow,
-            k: c * ks * ks,
-            oh,
-            ow,
+        let (c, h, w) = self.chw;
+        let b = obs.dim(0)?;
+        let x = super::as_f32(&obs)?.affine(f64::from(self.scale), 0.0)?;
+        Ok(if self.planar {
+            x.reshape((b, c, h, w))?.permute((0, 2, 3, 1))?.contiguous()?
+        } else {
+            x.reshape((b, h, w, c))?
         })
     }
 }
@@ -339,9 +327,10 @@ struct Residual {
 }
 
 impl Residual {
+    /// The block on `[B, H, W, C]`, each ReLU read by the convolution after it.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv0.forward(&x.relu()?)?;
-        let y = self.conv1.forward(&y.relu()?)?;
+        let y = self.conv0.forward(x, true, false)?;
+        let y = self.conv1.forward(&y, true, false)?;
         Ok((x + y)?)
     }
 }
@@ -368,8 +357,8 @@ pub struct ConvEncoder {
     spec: ConvSpec,
     features: usize,
     layers: Layers,
-    /// The first convolution's im2col gather over the observation row.
-    unfold: Unfold,
+    /// The observation rows as `[B, H, W, C]` f32.
+    input: ImageInput,
 }
 
 impl ConvEncoder {
@@ -417,13 +406,9 @@ impl ConvEncoder {
                 Layers::Impala(stages)
             }
         };
-        let first = match spec.kind {
-            ConvKind::Minatar => (16, 3, 1, 0),
-            ConvKind::Nature => NATURE[0],
-            ConvKind::ImpalaResnet => (IMPALA_CHANNELS[0], 3, 1, 1),
-        };
-        let unfold = Unfold::new(spec, chw, first)?;
-        Ok(Self { spec: spec.clone(), features, layers, unfold })
+        let planar = spec.shape.len() == 3 && spec.layout == ImageLayout::Chw;
+        let input = ImageInput { chw, planar, scale: spec.scale };
+        Ok(Self { spec: spec.clone(), features, layers, input })
     }
 
     /// Width of the output.
@@ -440,119 +425,25 @@ impl ConvEncoder {
     /// bytes (converted to f32 here, then scaled).
     pub fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         let b = obs.dim(0)?;
-        let x = obs.contiguous()?;
-        // The first convolution reads the rows as laid out (HWC or CHW), f32 or bytes, through
-        // its gather, which also scales them.
+        let x = self.input.forward(obs)?;
         let y = match &self.layers {
             Layers::Plain(convs) => {
                 let mut y = x;
-                for (i, conv) in convs.iter().enumerate() {
-                    y = if i == 0 { conv.forward_unfolded(&y, &self.unfold)? } else { conv.forward(&y)? }
-                        .relu()?;
+                for conv in convs {
+                    y = conv.forward(&y, false, true)?;
                 }
                 y
             }
             Layers::Impala(stages) => {
                 let mut y = x;
-                for (i, s) in stages.iter().enumerate() {
-                    y = if i == 0 {
-                        s.conv.forward_unfolded(&y, &self.unfold)?
-                    } else {
-                        s.conv.forward(&y)?
-                    };
-                    y = y.apply_op1(MaxPool2d::IMPALA)?;
+                for s in stages {
+                    y = MaxPool2d::IMPALA.forward(&s.conv.forward(&y, false, false)?)?;
                     y = s.res1.forward(&s.res0.forward(&y)?)?;
                 }
                 y.relu()?
             }
         };
-        Ok(y.reshape((b, self.features))?)
-    }
-}
-
-/// A max-pool over `[N, C, H, W]` with a square window, a stride and padding, whose padding
-/// never wins (PyTorch's `nn.MaxPool2d`, `ceil_mode=False`). The backward pass routes each
-/// output's gradient to the first maximum of its window in row-major order, as PyTorch's CPU
-/// kernel does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct MaxPool2d {
-    /// Window side.
-    pub kernel: usize,
-    /// Step between windows.
-    pub stride: usize,
-    /// Implicit −∞ border on each side.
-    pub padding: usize,
-}
-
-impl MaxPool2d {
-    /// IMPALA's pool: 3×3, stride 2, padding 1.
-    pub const IMPALA: Self = Self { kernel: 3, stride: 2, padding: 1 };
-
-    fn out_dims(&self, h: usize, w: usize) -> candle_core::Result<(usize, usize)> {
-        let (k, s, p) = (self.kernel, self.stride, self.padding);
-        if k == 0 || s == 0 || 2 * p > k || h + 2 * p < k || w + 2 * p < k {
-            candle_core::bail!("herd-max-pool2d: window {k}, stride {s}, padding {p} on {h}×{w}")
-        }
-        Ok(((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1))
-    }
-
-    /// For every output element (row-major `[N, C, OH, OW]`), the flat input index of its
-    /// window's first maximum.
-    fn argmax(
-        &self,
-        x: &[f32],
-        (n, c, h, w): (usize, usize, usize, usize),
-    ) -> candle_core::Result<Vec<usize>> {
-        let (oh, ow) = self.out_dims(h, w)?;
-        let mut idx = Vec::with_capacity(n * c * oh * ow);
-        for plane in 0..n * c {
-            let base = plane * h * w;
-            for oy in 0..oh {
-                let y0 = (oy * self.stride) as isize - self.padding as isize;
-                for ox in 0..ow {
-                    let x0 = (ox * self.stride) as isize - self.padding as isize;
-                    let (mut best, mut at) = (f32::NEG_INFINITY, usize::MAX);
-                    for y in y0.max(0)..(y0 + self.kernel as isize).min(h as isize) {
-                        for xx in x0.max(0)..(x0 + self.kernel as isize).min(w as isize) {
-                            let i = base + y as usize * w + xx as usize;
-                            if at == usize::MAX || x[i] > best || x[i].is_nan() {
-                                best = x[i];
-                                at = i;
-                            }
-                        }
-                    }
-                    idx.push(at);
-                }
-            }
-        }
-        Ok(idx)
-    }
-}
-
-impl CustomOp1 for MaxPool2d {
-    fn name(&self) -> &'static str {
-        "herd-max-pool2d"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(x) = storage else {
-            candle_core::bail!("herd-max-pool2d: only f32 is supported")
-        };
-        let x = super::fast_tanh::contiguous(x, layout)?;
-        let (n, c, h, w) = layout.shape().dims4()?;
-        let (oh, ow) = self.out_dims(h, w)?;
-        let out = self.argmax(x, (n, c, h, w))?.into_iter().map(|i| x[i]).collect();
-        Ok((CpuStorage::F32(out), Shape::from_dims(&[n, c, oh, ow])))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let dims = arg.dims4()?;
-        let x = arg.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let mut dx = vec![0.0f32; x.len()];
-        for (i, gi) in self.argmax(&x, dims)?.into_iter().zip(g) {
-            dx[i] += gi;
-        }
-        Ok(Some(Tensor::from_vec(dx, dims, arg.device())?))
+        // Channel-major, as PyTorch's `nn.Flatten` of `[B, C, H, W]` (the MLP's input order).
+        Ok(y.permute((0, 3, 1, 2))?.contiguous()?.reshape((b, self.features))?)
     }
 }

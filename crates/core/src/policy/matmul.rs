@@ -103,12 +103,41 @@ impl<'a> View<'a> {
 /// # Panics
 /// When a view or the destination is too small for the shape.
 pub(crate) fn matmul(
+    shape: (usize, usize, usize),
+    dst: &mut [f32],
+    dst_strides: (usize, usize),
+    accumulate: bool,
+    lhs: View<'_>,
+    rhs: View<'_>,
+) {
+    product(shape, dst, dst_strides, accumulate, lhs, rhs, true)
+}
+
+/// [`matmul`] on the calling thread whatever the thread setting: for callers that split a
+/// larger computation across threads themselves (the convolutions, [`super::conv2d`]), and
+/// whose sums must not depend on how many threads there are.
+///
+/// # Panics
+/// As [`matmul`].
+pub(crate) fn matmul_one_thread(
+    shape: (usize, usize, usize),
+    dst: &mut [f32],
+    dst_strides: (usize, usize),
+    accumulate: bool,
+    lhs: View<'_>,
+    rhs: View<'_>,
+) {
+    product(shape, dst, dst_strides, accumulate, lhs, rhs, false)
+}
+
+fn product(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     (dst_rs, dst_cs): (usize, usize),
     accumulate: bool,
     lhs: View<'_>,
     rhs: View<'_>,
+    threads: bool,
 ) {
     assert!(lhs.fits(m, k) && rhs.fits(k, n), "herd matmul: an operand is out of bounds");
     assert!(
@@ -144,11 +173,11 @@ pub(crate) fn matmul(
         let p = Product { rhs: View::rows(&packed, n), ..p };
         return run(Kernel::SmallK, &p, dst);
     }
-    call_gemm(&p, dst)
+    call_gemm(&p, dst, threads)
 }
 
-/// The product through `gemm`.
-fn call_gemm(p: &Product<'_>, dst: &mut [f32]) {
+/// The product through `gemm`, on [`parallelism`]'s threads where `threads` allows.
+fn call_gemm(p: &Product<'_>, dst: &mut [f32], threads: bool) {
     let Product { m, n, k, dst_rs, dst_cs, accumulate, lhs, rhs } = *p;
     // SAFETY: `matmul` asserted that every element gemm reads or writes lies inside the
     // slices, and dst does not alias the inputs (it is borrowed mutably while they are
@@ -173,7 +202,7 @@ fn call_gemm(p: &Product<'_>, dst: &mut [f32]) {
             false,
             false,
             false,
-            parallelism(m * n * k),
+            if threads { parallelism(m * n * k) } else { Parallelism::None },
         )
     }
 }

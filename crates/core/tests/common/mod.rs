@@ -98,3 +98,24 @@ pub(crate) fn report(failures: &[String], checked: usize) {
         failures.join("\n")
     );
 }
+
+/// A tensor of `conv_cases.json` or `conv_layer_cases.json`: `{"shape", "f32"|"f64": base64 of little-endian bytes}`.
+pub(crate) fn b64_tensor(v: &serde_json::Value) -> (Vec<usize>, Vec<f64>) {
+    use base64::Engine;
+    let shape: Vec<usize> =
+        v["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+    let (key, width) = if v.get("f32").is_some() { ("f32", 4) } else { ("f64", 8) };
+    let bytes = base64::engine::general_purpose::STANDARD.decode(v[key].as_str().unwrap()).unwrap();
+    let data: Vec<f64> = bytes
+        .chunks_exact(width)
+        .map(|c| {
+            if width == 4 {
+                f64::from(f32::from_le_bytes(c.try_into().unwrap()))
+            } else {
+                f64::from_le_bytes(c.try_into().unwrap())
+            }
+        })
+        .collect();
+    assert_eq!(data.len(), shape.iter().product::<usize>(), "tensor of shape {shape:?}");
+    (shape, data)
+}
