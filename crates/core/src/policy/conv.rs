@@ -31,7 +31,7 @@ use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::conv2d::{Conv2dParams, conv2d_nhwc};
+use super::conv2d::{Conv2dParams, ImageRows, conv2d_nhwc, conv2d_observations};
 use super::init::orthogonal;
 pub use super::max_pool::MaxPool2d;
 use super::params::ParamStore;
@@ -245,77 +245,80 @@ impl Conv {
         let p = Conv2dParams { stride: self.stride, padding: self.padding, relu_input, relu_output };
         conv2d_nhwc(x, &self.weight, &self.bias, p)
     }
-}
 
-/// `out = scale · rows` as `[B, H, W, C]` f32, from f32 or byte rows laid out HWC or CHW: the
-/// byte-to-float conversion, the input scale and the layout change in one pass. Forward only:
-/// its input is an observation, never a parameter.
-#[derive(Debug, Clone, Copy)]
-struct ImageInput {
-    chw: (usize, usize, usize),
-    /// The rows are channels × height × width (else height × width × channels).
-    planar: bool,
-    scale: f32,
-}
-
-impl ImageInput {
-    fn convert<T: Copy>(&self, x: &[T], to_f32: impl Fn(T) -> f32) -> Vec<f32> {
-        let (c, h, w) = self.chw;
-        let s = self.scale;
-        if !self.planar {
-            return x.iter().map(|&v| to_f32(v) * s).collect();
-        }
-        let mut out = vec![0.0f32; x.len()];
-        for (src, dst) in x.chunks_exact(c * h * w).zip(out.chunks_exact_mut(c * h * w)) {
-            for (ch, plane) in src.chunks_exact(h * w).enumerate() {
-                for (i, &v) in plane.iter().enumerate() {
-                    dst[i * c + ch] = to_f32(v) * s;
-                }
-            }
-        }
-        out
+    /// `relu?(conv(x) + b)` of observation rows `[B, C·H·W]` holding images as `rows` says:
+    /// `[B, OH, OW, C_out]`.
+    fn forward_rows(&self, obs: &Tensor, rows: ImageRows, relu_output: bool) -> Result<Tensor> {
+        let p = Conv2dParams { stride: self.stride, padding: self.padding, relu_input: false, relu_output };
+        conv2d_observations(obs, rows, &self.weight, &self.bias, p)
     }
 }
 
-impl CustomOp1 for ImageInput {
+/// `[B, H, W, C]` → `[B, C·H·W]`, channel-major as PyTorch's `nn.Flatten` of `[B, C, H, W]`,
+/// optionally through a ReLU (IMPALA's last one): one transpose per image, where Candle's
+/// permute-then-copy walks the strided view element by element (12 % of a MinAtar forward
+/// pass in the profile). Its backward pass is the transpose back (masked by `y > 0` with the
+/// ReLU).
+#[derive(Debug, Clone, Copy)]
+struct ChannelMajor {
+    relu: bool,
+}
+
+impl ChannelMajor {
+    fn forward(self, x: &Tensor) -> Result<Tensor> {
+        if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+            return Ok(x.contiguous()?.apply_op1(self)?);
+        }
+        let (b, h, w, c) = x.dims4()?;
+        let y = x.permute((0, 3, 1, 2))?.contiguous()?.reshape((b, c * h * w))?;
+        Ok(if self.relu { y.relu()? } else { y })
+    }
+}
+
+/// `dst[c·P + p] = src[p·C + c]` for every image: `P` pixels of `C` channels.
+fn transpose_images(src: &[f32], dst: &mut [f32], p: usize, c: usize, relu: bool) {
+    for (s, d) in src.chunks_exact(p * c).zip(dst.chunks_exact_mut(p * c)) {
+        for (i, px) in s.chunks_exact(c).enumerate() {
+            for (ch, &v) in px.iter().enumerate() {
+                d[ch * p + i] = if relu { v.max(0.0) } else { v };
+            }
+        }
+    }
+}
+
+impl CustomOp1 for ChannelMajor {
     fn name(&self) -> &'static str {
-        "herd-image-input"
+        "herd-channel-major"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (rows, width) = layout.shape().dims2()?;
-        let (c, h, w) = self.chw;
-        if width != c * h * w {
-            candle_core::bail!("herd-image-input: rows of {width}, the torso reads {}", c * h * w)
-        }
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("herd-image-input: the observation rows must be contiguous")
-        };
-        let out = match storage {
-            CpuStorage::F32(x) => self.convert(&x[start..end], |v| v),
-            CpuStorage::U8(x) => self.convert(&x[start..end], f32::from),
-            _ => candle_core::bail!("herd-image-input: observations are f32 or u8"),
-        };
-        Ok((CpuStorage::F32(out), Shape::from_dims(&[rows, h, w, c])))
+        let CpuStorage::F32(x) = storage else { candle_core::bail!("herd-channel-major: only f32") };
+        let x = super::fast_tanh::contiguous(x, layout)?;
+        let (b, h, w, c) = layout.shape().dims4()?;
+        let mut y = vec![0.0f32; x.len()];
+        transpose_images(x, &mut y, h * w, c, self.relu);
+        Ok((CpuStorage::F32(y), Shape::from_dims(&[b, c * h * w])))
     }
-}
 
-impl ImageInput {
-    /// `[B, H, W, C]` f32 of `obs` `[B, obs_dim]`: this op on the CPU, Candle's generic ops
-    /// elsewhere.
-    fn forward(&self, obs: &Tensor) -> Result<Tensor> {
-        let obs = obs.contiguous()?;
-        if obs.device().is_cpu() {
-            return Ok(obs.apply_op1_no_bwd(self)?);
-        }
-        let (c, h, w) = self.chw;
-        let b = obs.dim(0)?;
-        let x = super::as_f32(&obs)?.affine(f64::from(self.scale), 0.0)?;
-        Ok(if self.planar {
-            x.reshape((b, c, h, w))?.permute((0, 2, 3, 1))?.contiguous()?
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let (_, h, w, c) = arg.dims4()?;
+        let grad = grad_res.contiguous()?;
+        let (gs, gl) = grad.storage_and_layout();
+        let g = super::fast_tanh::cpu_f32(&gs, gl, "gradient")?;
+        let mut dx = vec![0.0f32; g.len()];
+        let p = h * w;
+        // The inverse transpose: image rows of C channel planes of P pixels back to P × C.
+        let masked: Vec<f32>;
+        let g = if self.relu {
+            let (ys, yl) = res.storage_and_layout();
+            let y = super::fast_tanh::cpu_f32(&ys, yl, "output")?;
+            masked = g.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { 0.0 }).collect();
+            &masked[..]
         } else {
-            x.reshape((b, h, w, c))?
-        })
+            g
+        };
+        transpose_images(g, &mut dx, c, p, false);
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
 }
 
@@ -357,8 +360,8 @@ pub struct ConvEncoder {
     spec: ConvSpec,
     features: usize,
     layers: Layers,
-    /// The observation rows as `[B, H, W, C]` f32.
-    input: ImageInput,
+    /// How the observation rows hold the image the first convolution reads.
+    input: ImageRows,
 }
 
 impl ConvEncoder {
@@ -407,7 +410,7 @@ impl ConvEncoder {
             }
         };
         let planar = spec.shape.len() == 3 && spec.layout == ImageLayout::Chw;
-        let input = ImageInput { chw, planar, scale: spec.scale };
+        let input = ImageRows { chw, planar, scale: spec.scale };
         Ok(Self { spec: spec.clone(), features, layers, input })
     }
 
@@ -425,25 +428,34 @@ impl ConvEncoder {
     /// bytes (converted to f32 here, then scaled).
     pub fn forward(&self, obs: &Tensor) -> Result<Tensor> {
         let b = obs.dim(0)?;
-        let x = self.input.forward(obs)?;
+        // The first convolution reads the rows as laid out (HWC or CHW, f32 or bytes, scaled).
         let y = match &self.layers {
             Layers::Plain(convs) => {
-                let mut y = x;
-                for conv in convs {
-                    y = conv.forward(&y, false, true)?;
+                let mut y = obs.clone();
+                for (i, conv) in convs.iter().enumerate() {
+                    y = if i == 0 {
+                        conv.forward_rows(&y, self.input, true)?
+                    } else {
+                        conv.forward(&y, false, true)?
+                    };
                 }
-                y
+                ChannelMajor { relu: false }.forward(&y)?
             }
             Layers::Impala(stages) => {
-                let mut y = x;
-                for s in stages {
-                    y = MaxPool2d::IMPALA.forward(&s.conv.forward(&y, false, false)?)?;
+                let mut y = obs.clone();
+                for (i, s) in stages.iter().enumerate() {
+                    let c = if i == 0 {
+                        s.conv.forward_rows(&y, self.input, false)?
+                    } else {
+                        s.conv.forward(&y, false, false)?
+                    };
+                    y = MaxPool2d::IMPALA.forward(&c)?;
                     y = s.res1.forward(&s.res0.forward(&y)?)?;
                 }
-                y.relu()?
+                ChannelMajor { relu: true }.forward(&y)?
             }
         };
         // Channel-major, as PyTorch's `nn.Flatten` of `[B, C, H, W]` (the MLP's input order).
-        Ok(y.permute((0, 3, 1, 2))?.contiguous()?.reshape((b, self.features))?)
+        Ok(y.reshape((b, self.features))?)
     }
 }

@@ -33,11 +33,12 @@
 
 use std::borrow::Cow;
 use std::cell::RefCell;
+use std::thread::LocalKey;
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::fast_tanh::{cpu_f32, f32_of};
+use super::fast_tanh::{contiguous, cpu_f32, f32_of};
 use super::matmul::{View, matmul_one_thread, repeat_rows};
 use crate::Result;
 
@@ -68,9 +69,90 @@ pub fn conv2d_nhwc(x: &Tensor, w: &Tensor, b: &Tensor, p: Conv2dParams) -> Resul
         && [x.dtype(), w.dtype(), b.dtype()].iter().all(|&d| d == DType::F32)
         && x.rank() == 4;
     if fused {
-        return Ok(x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, ConvOp(p))?);
+        let op = ConvOp { params: p, rows: None };
+        return Ok(x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?);
     }
     generic(x, w, b, p)
+}
+
+/// How observation rows hold an image: `(C, H, W)`, planar (channels × height × width, a frame
+/// stack) or interleaved (height × width × channels, MinAtar, Atari frames), and the factor
+/// every value is multiplied by (1/255 for byte frames).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageRows {
+    /// Channels, height and width of one image.
+    pub chw: (usize, usize, usize),
+    /// Channels × height × width (else height × width × channels).
+    pub planar: bool,
+    /// Every value is multiplied by this.
+    pub scale: f32,
+}
+
+impl ImageRows {
+    /// Values of one image.
+    fn len(&self) -> usize {
+        self.chw.0 * self.chw.1 * self.chw.2
+    }
+
+    /// Images `first..first + count` of `rows` as channels-last f32 times the scale, into `dst`.
+    fn convert<T: Copy>(
+        &self,
+        rows: &[T],
+        to_f32: impl Fn(T) -> f32,
+        first: usize,
+        count: usize,
+        dst: &mut [f32],
+    ) {
+        let (c, h, w) = self.chw;
+        let (len, s) = (self.len(), self.scale);
+        let src = &rows[first * len..(first + count) * len];
+        if !self.planar {
+            dst.iter_mut().zip(src).for_each(|(d, &v)| *d = to_f32(v) * s);
+            return;
+        }
+        for (img, out) in src.chunks_exact(len).zip(dst.chunks_exact_mut(len)) {
+            for (i, px) in out.chunks_exact_mut(c).enumerate().take(h * w) {
+                for (ch, d) in px.iter_mut().enumerate() {
+                    *d = to_f32(img[ch * h * w + i]) * s;
+                }
+            }
+        }
+    }
+
+    /// `[B, H, W, C]` f32 of rows `[B, C·H·W]` from Candle's generic ops (any device).
+    pub fn generic(&self, obs: &Tensor) -> Result<Tensor> {
+        let (c, h, w) = self.chw;
+        let b = obs.dim(0)?;
+        let x = super::as_f32(obs)?.affine(f64::from(self.scale), 0.0)?;
+        Ok(if self.planar {
+            x.reshape((b, c, h, w))?.permute((0, 2, 3, 1))?.contiguous()?
+        } else {
+            x.reshape((b, h, w, c))?
+        })
+    }
+}
+
+/// A network's first convolution, straight from observation rows `[B, C·H·W]` (f32 or
+/// bytes, laid out as `rows` says): [`conv2d_nhwc`] of the rows as channels-last f32, where
+/// each thread converts only its own group of images, into a buffer it keeps, just before
+/// their fields are gathered (no batch-sized f32 copy of the observations). No gradient flows
+/// into the observations.
+pub fn conv2d_observations(
+    obs: &Tensor,
+    rows: ImageRows,
+    w: &Tensor,
+    b: &Tensor,
+    p: Conv2dParams,
+) -> Result<Tensor> {
+    let fused = obs.device().is_cpu()
+        && matches!(obs.dtype(), DType::F32 | DType::U8)
+        && [w.dtype(), b.dtype()].iter().all(|&d| d == DType::F32)
+        && obs.rank() == 2;
+    if fused {
+        let op = ConvOp { params: p, rows: Some(rows) };
+        return Ok(obs.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, op)?);
+    }
+    generic(&rows.generic(obs)?.detach(), w, b, p)
 }
 
 /// The same function from Candle's generic ops (`conv2d` in `[N, C, H, W]`).
@@ -98,8 +180,24 @@ struct Geometry {
 }
 
 impl Geometry {
-    fn new(x: &Layout, w: &Layout, b: &Layout, p: Conv2dParams) -> candle_core::Result<Self> {
-        let (n, h, wd, cin) = x.shape().dims4()?;
+    /// The geometry of an input of `x`'s shape, or of rows of images as `rows` says.
+    fn new(
+        x: &Layout,
+        rows: Option<ImageRows>,
+        w: &Layout,
+        b: &Layout,
+        p: Conv2dParams,
+    ) -> candle_core::Result<Self> {
+        let (n, h, wd, cin) = match rows {
+            None => x.shape().dims4()?,
+            Some(r) => {
+                let (n, len) = x.shape().dims2()?;
+                if len != r.len() {
+                    candle_core::bail!("herd-conv2d: rows of {len}, images of {:?} hold {}", r.chw, r.len())
+                }
+                (n, r.chw.1, r.chw.2, r.chw.0)
+            }
+        };
         let (cout, wcin, k, k2) = w.shape().dims4()?;
         let fits = wcin == cin && k == k2 && k > 0 && p.stride > 0 && b.shape().dims() == [cout];
         let (hp, wp) = (h + 2 * p.padding, wd + 2 * p.padding);
@@ -122,7 +220,7 @@ impl Geometry {
     /// rows gathered into this thread's scratch buffer, then one product.
     fn forward(
         &self,
-        x: &[f32],
+        x: Input<'_>,
         wp: &[f32],
         bias: Option<&[f32]>,
         relu_input: bool,
@@ -138,20 +236,22 @@ impl Geometry {
         let groups: Vec<&mut [f32]> = y.chunks_mut(gi * positions * self.cout).collect();
         for_groups(groups, |group, out| {
             let img0 = group * gi;
-            let xs = &x[img0 * self.image()..];
-            scratch(chunk * depth, |cols| {
-                for (c, dst) in out.chunks_mut(chunk * self.cout).enumerate() {
-                    let (r0, n) = (img0 * positions + c * chunk, dst.len() / self.cout);
-                    self.im2col(xs, img0, relu_input, r0, n, cols);
-                    matmul_one_thread(
-                        (n, self.cout, depth),
-                        dst,
-                        (self.cout, 1),
-                        true,
-                        View::rows(&cols[..n * depth], depth),
-                        View::rows(wp, self.cout),
-                    );
-                }
+            let images = out.len() / (positions * self.cout);
+            x.with_images(self, img0, images, |xs| {
+                scratch(&COLS, chunk * depth, |cols| {
+                    for (c, dst) in out.chunks_mut(chunk * self.cout).enumerate() {
+                        let (r0, n) = (img0 * positions + c * chunk, dst.len() / self.cout);
+                        self.im2col(xs, img0, relu_input, r0, n, cols);
+                        matmul_one_thread(
+                            (n, self.cout, depth),
+                            dst,
+                            (self.cout, 1),
+                            true,
+                            View::rows(&cols[..n * depth], depth),
+                            View::rows(wp, self.cout),
+                        );
+                    }
+                })
             });
             if relu_output {
                 out.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -336,13 +436,16 @@ fn add(dst: &mut [f32], src: &[f32]) {
 }
 
 thread_local! {
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// Receptive fields (and their gradients) of one chunk of rows.
+    static COLS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// One group's images converted from observation rows.
+    static IMAGES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Runs `f` on this thread's scratch buffer of at least `len` values (kept between calls;
-/// a nested call gets a buffer of its own).
-fn scratch<T>(len: usize, f: impl FnOnce(&mut [f32]) -> T) -> T {
-    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+/// Runs `f` on one of this thread's scratch buffers, of at least `len` values (kept between
+/// calls; a nested call on the same buffer gets one of its own).
+fn scratch<T>(key: &'static LocalKey<RefCell<Vec<f32>>>, len: usize, f: impl FnOnce(&mut [f32]) -> T) -> T {
+    key.with(|cell| match cell.try_borrow_mut() {
         Ok(mut buf) => {
             if buf.len() < len {
                 buf.resize(len, 0.0);
@@ -351,6 +454,46 @@ fn scratch<T>(len: usize, f: impl FnOnce(&mut [f32]) -> T) -> T {
         }
         Err(_) => f(&mut vec![0.0; len]),
     })
+}
+
+/// What a convolution reads: channels-last activations, or observation rows.
+#[derive(Clone, Copy)]
+enum Input<'a> {
+    /// `[N, H, W, C]` f32.
+    Nhwc(&'a [f32]),
+    /// Rows of f32 images.
+    F32Rows(&'a [f32], ImageRows),
+    /// Rows of byte images.
+    U8Rows(&'a [u8], ImageRows),
+}
+
+impl<'a> Input<'a> {
+    /// The op's input storage: observation rows when `rows` says how they hold images.
+    fn of(s: &'a CpuStorage, l: &Layout, rows: Option<ImageRows>) -> candle_core::Result<Self> {
+        Ok(match (rows, s) {
+            (None, _) => Self::Nhwc(f32_of(s, l, "x")?),
+            (Some(r), CpuStorage::F32(v)) => Self::F32Rows(contiguous(v, l)?, r),
+            (Some(r), CpuStorage::U8(v)) => Self::U8Rows(contiguous(v, l)?, r),
+            (Some(_), _) => candle_core::bail!("herd-conv2d: observations are f32 or u8"),
+        })
+    }
+
+    /// Runs `f` on images `img0..img0 + count` as channels-last f32: a slice of the
+    /// activations from image `img0` on, or the rows converted into this thread's buffer.
+    fn with_images<T>(self, g: &Geometry, img0: usize, count: usize, f: impl FnOnce(&[f32]) -> T) -> T {
+        let len = count * g.image();
+        match self {
+            Self::Nhwc(x) => f(&x[img0 * g.image()..]),
+            Self::F32Rows(x, r) => scratch(&IMAGES, len, |buf| {
+                r.convert(x, |v| v, img0, count, buf);
+                f(buf)
+            }),
+            Self::U8Rows(x, r) => scratch(&IMAGES, len, |buf| {
+                r.convert(x, f32::from, img0, count, buf);
+                f(buf)
+            }),
+        }
+    }
 }
 
 /// Whether the groups go to Rayon's threads: more than one thread configured, and more than
@@ -368,7 +511,12 @@ fn for_groups<I: Send, F: Fn(usize, I) + Sync>(items: Vec<I>, f: F) {
     }
 }
 
-struct ConvOp(Conv2dParams);
+/// The convolution op: its hyper-parameters, and how its input holds images where it reads
+/// observation rows.
+struct ConvOp {
+    params: Conv2dParams,
+    rows: Option<ImageRows>,
+}
 
 impl CustomOp3 for ConvOp {
     fn name(&self) -> &'static str {
@@ -384,9 +532,11 @@ impl CustomOp3 for ConvOp {
         sb: &CpuStorage,
         lb: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let g = Geometry::new(lx, lw, lb, self.0)?;
-        let (x, w, b) = (f32_of(sx, lx, "x")?, f32_of(sw, lw, "weight")?, f32_of(sb, lb, "bias")?);
-        let y = g.forward(x, &g.pack(w), Some(b), self.0.relu_input, self.0.relu_output);
+        let p = self.params;
+        let g = Geometry::new(lx, self.rows, lw, lb, p)?;
+        let x = Input::of(sx, lx, self.rows)?;
+        let (w, b) = (f32_of(sw, lw, "weight")?, f32_of(sb, lb, "bias")?);
+        let y = g.forward(x, &g.pack(w), Some(b), p.relu_input, p.relu_output);
         Ok((CpuStorage::F32(y), Shape::from_dims(&[g.n, g.oh, g.ow, g.cout])))
     }
 
@@ -399,7 +549,8 @@ impl CustomOp3 for ConvOp {
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
-        let g = Geometry::new(x.layout(), w.layout(), b.layout(), self.0)?;
+        let p = self.params;
+        let g = Geometry::new(x.layout(), self.rows, w.layout(), b.layout(), p)?;
         let grad = grad_res.contiguous()?;
         let (g_store, g_layout) = grad.storage_and_layout();
         let (y_store, y_layout) = res.storage_and_layout();
@@ -407,13 +558,16 @@ impl CustomOp3 for ConvOp {
         let (w_store, w_layout) = w.storage_and_layout();
         let gv = cpu_f32(&g_store, g_layout, "gradient")?;
         let yv = cpu_f32(&y_store, y_layout, "output")?;
-        let xv = cpu_f32(&x_store, x_layout, "x")?;
+        let xv = match &*x_store {
+            candle_core::Storage::Cpu(cpu) => Input::of(cpu, x_layout, self.rows)?,
+            _ => candle_core::bail!("herd-conv2d: x is not on the CPU"),
+        };
         let wv = cpu_f32(&w_store, w_layout, "weight")?;
         let wp = g.pack(wv);
         let (positions, depth, chunk, gi) = (g.positions(), g.depth(), g.chunk_rows(), g.group_images());
 
         // g' = g ⊙ 1[y > 0] where the output is ReLU-activated.
-        let gp: Cow<'_, [f32]> = if self.0.relu_output {
+        let gp: Cow<'_, [f32]> = if p.relu_output {
             Cow::Owned(gv.iter().zip(yv).map(|(&d, &y)| if y > 0.0 { d } else { 0.0 }).collect())
         } else {
             Cow::Borrowed(gv)
@@ -423,13 +577,14 @@ impl CustomOp3 for ConvOp {
             add(&mut db, row);
         }
 
-        let want_dx = x.track_op();
+        // Observation rows carry no gradient.
+        let want_dx = x.track_op() && self.rows.is_none();
         // ∂x as the forward pass of the transposed convolution where the stride is 1 (one
         // gather and one well-shaped product per chunk); else ∂cols = g'·W_pᵀ and col2im below.
         let transposed = if want_dx { g.transposed(wv) } else { None };
         let mut dx = match &transposed {
-            Some((t, tp)) => t.forward(&gp, tp, None, false, false),
-            None if want_dx => vec![0.0f32; xv.len()],
+            Some((t, tp)) => t.forward(Input::Nhwc(&gp), tp, None, false, false),
+            None if want_dx => vec![0.0f32; x.elem_count()],
             None => Vec::new(),
         };
         let col2im = want_dx && transposed.is_none();
@@ -443,44 +598,46 @@ impl CustomOp3 for ConvOp {
         let work: Vec<_> = partials.chunks_mut(depth * g.cout).zip(dx_parts).collect();
         for_groups(work, |group, (dw, mut dxg)| {
             let img0 = group * gi;
-            let grads = &gp[img0 * positions * g.cout..((img0 + gi).min(g.n)) * positions * g.cout];
-            let xs = &xv[img0 * g.image()..];
-            scratch(2 * chunk * depth, |buf| {
-                let (cols, dcols) = buf.split_at_mut(chunk * depth);
-                for (c, gc) in grads.chunks(chunk * g.cout).enumerate() {
-                    let (r0, n) = (img0 * positions + c * chunk, gc.len() / g.cout);
-                    g.im2col(xs, img0, self.0.relu_input, r0, n, cols);
-                    // ∂W_p [K, C_out] += colsᵀ · g'.
-                    matmul_one_thread(
-                        (depth, g.cout, n),
-                        dw,
-                        (g.cout, 1),
-                        c > 0,
-                        View::transposed(&cols[..n * depth], depth),
-                        View::rows(gc, g.cout),
-                    );
-                    if let (Some(dxg), true) = (dxg.as_deref_mut(), col2im) {
-                        // ∂cols [n, K] = g' · W_pᵀ, added back onto the fields' pixels.
+            let images = gi.min(g.n - img0);
+            let grads = &gp[img0 * positions * g.cout..(img0 + images) * positions * g.cout];
+            xv.with_images(&g, img0, images, |xs| {
+                scratch(&COLS, 2 * chunk * depth, |buf| {
+                    let (cols, dcols) = buf.split_at_mut(chunk * depth);
+                    for (c, gc) in grads.chunks(chunk * g.cout).enumerate() {
+                        let (r0, n) = (img0 * positions + c * chunk, gc.len() / g.cout);
+                        g.im2col(xs, img0, p.relu_input, r0, n, cols);
+                        // ∂W_p [K, C_out] += colsᵀ · g'.
                         matmul_one_thread(
-                            (n, depth, g.cout),
-                            dcols,
-                            (depth, 1),
-                            false,
+                            (depth, g.cout, n),
+                            dw,
+                            (g.cout, 1),
+                            c > 0,
+                            View::transposed(&cols[..n * depth], depth),
                             View::rows(gc, g.cout),
-                            View::transposed(&wp, g.cout),
                         );
-                        g.col2im(dcols, img0, r0, n, dxg);
-                    }
-                }
-            });
-            if let (Some(dxg), true) = (dxg, self.0.relu_input) {
-                let xg = &xs[..dxg.len()];
-                dxg.iter_mut().zip(xg).for_each(|(d, &v)| {
-                    if v <= 0.0 {
-                        *d = 0.0
+                        if let (Some(dxg), true) = (dxg.as_deref_mut(), col2im) {
+                            // ∂cols [n, K] = g' · W_pᵀ, added back onto the fields' pixels.
+                            matmul_one_thread(
+                                (n, depth, g.cout),
+                                dcols,
+                                (depth, 1),
+                                false,
+                                View::rows(gc, g.cout),
+                                View::transposed(&wp, g.cout),
+                            );
+                            g.col2im(dcols, img0, r0, n, dxg);
+                        }
                     }
                 });
-            }
+                if let (Some(dxg), true) = (dxg, p.relu_input) {
+                    let len = dxg.len();
+                    dxg.iter_mut().zip(&xs[..len]).for_each(|(d, &v)| {
+                        if v <= 0.0 {
+                            *d = 0.0
+                        }
+                    });
+                }
+            });
         });
         // The groups' partial ∂W_p summed in group order: the same bits on any thread count.
         let (first, rest) = partials.split_at_mut(depth * g.cout);
@@ -562,6 +719,39 @@ mod tests {
                 for (v, what) in [(&x, "dx"), (&wt, "dw"), (&b, "db")] {
                     close(ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap(), what);
                 }
+            }
+        }
+    }
+
+    /// The first layer straight from observation rows (bytes and f32, planar and interleaved,
+    /// batches of one thread group and of several) is the convolution of the rows converted to
+    /// channels-last f32 first: the same outputs and weight and bias gradients, bit for bit.
+    #[test]
+    fn observation_rows_are_the_converted_images() {
+        let dev = Device::Cpu;
+        for (n, planar, bytes) in [(3, true, true), (9, false, true), (20, true, false), (1, false, false)] {
+            let (c, h, w, cout) = (4, 21, 17, 8);
+            let rows = ImageRows { chw: (c, h, w), planar, scale: if bytes { 1.0 / 255.0 } else { 0.5 } };
+            let raw: Vec<u8> = (0..n * c * h * w).map(|i| ((i * 37 + 11) % 256) as u8).collect();
+            let obs = if bytes {
+                Tensor::from_vec(raw, (n, c * h * w), &dev).unwrap()
+            } else {
+                let v: Vec<f32> = raw.iter().map(|&b| f32::from(b) - 100.0).collect();
+                Tensor::from_vec(v, (n, c * h * w), &dev).unwrap()
+            };
+            let wt = Var::from_vec(values(cout * c * 9, 2), (cout, c, 3, 3), &dev).unwrap();
+            let b = Var::from_vec(values(cout, 3), cout, &dev).unwrap();
+            let p = Conv2dParams { stride: 2, padding: 1, relu_input: false, relu_output: true };
+            let direct = conv2d_observations(&obs, rows, wt.as_tensor(), b.as_tensor(), p).unwrap();
+            let nhwc = rows.generic(&obs).unwrap();
+            let converted = conv2d_nhwc(&nhwc, wt.as_tensor(), b.as_tensor(), p).unwrap();
+            let v = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(v(&direct), v(&converted), "{n} images, planar {planar}, bytes {bytes}");
+            let up = Tensor::from_vec(values(direct.elem_count(), 4), direct.shape(), &dev).unwrap();
+            let ga = (&direct * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = (&converted * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            for var in [&wt, &b] {
+                assert_eq!(v(ga.get(var.as_tensor()).unwrap()), v(gb.get(var.as_tensor()).unwrap()));
             }
         }
     }
