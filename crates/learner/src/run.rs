@@ -228,17 +228,20 @@ async fn serve(opts: LearnerOptions, on_listening: impl FnOnce(SocketAddr)) -> R
     let trainer = {
         let (stop, handle, window) = (stop_tx.clone(), tokio::runtime::Handle::current(), window.clone());
         let sink = opts.intake_sink;
+        let threads = cfg.learner.threads as usize;
         std::thread::Builder::new()
             .name("herd-trainer".into())
             .spawn(move || {
-                trainer::run_thread(
-                    trainer,
-                    queue_rx,
-                    stop,
-                    handle,
-                    move |waited, behind| window.rollout_dequeued(waited, behind),
-                    sink,
-                )
+                herd_core::policy::with_kernel_threads(threads, move || {
+                    trainer::run_thread(
+                        trainer,
+                        queue_rx,
+                        stop,
+                        handle,
+                        move |waited, behind| window.rollout_dequeued(waited, behind),
+                        sink,
+                    )
+                })?
             })
             .map_err(|e| LearnerError::Io { path: "herd-trainer thread".into(), source: e })?
     };

@@ -490,7 +490,7 @@ fn bench_policy(opts: &BenchOptions, emit: &mut impl FnMut(Measurement)) -> Resu
 /// The three convolutional torsos with 128- (MinAtar) or 256-unit (Atari) layers after them and
 /// a shared torso, as the presets build them: MinAtar's network on Breakout's 10 × 10 × 4
 /// image (HWC bytes), the Nature DQN CNN and the IMPALA ResNet on a stack of four 84 × 84
-/// Atari frames (CHW bytes, scaled by 1/255). Acting at batch 1, 64 and 256 and one train step
+/// Atari frames (CHW bytes, scaled by 1/255). Acting at batch 1, 16 (the MinAtar presets' actors), 64 and 256 and one train step
 /// (IMPALA loss shape, backward, Adam) at batch 256, on byte observations as the learner holds
 /// them.
 fn bench_conv(opts: &BenchOptions, ceiling: f64, emit: &mut impl FnMut(Measurement)) -> Result<()> {
@@ -518,7 +518,7 @@ fn bench_conv(opts: &BenchOptions, ceiling: f64, emit: &mut impl FnMut(Measureme
         let macs = (conv_macs + mlp_macs(features, &[hidden], n_actions + 1, 1)) as f64;
         let p = ActorCritic::new(spec, 0)?;
         let cell = |i: usize| if scale == 1.0 { (i * 7 % 5 == 0) as u8 } else { (i * 37 % 251) as u8 };
-        for b in [1usize, 64, 256] {
+        for b in [1usize, 16, 64, 256] {
             let obs: Vec<f32> = (0..b * dim).map(|i| f32::from(cell(i))).collect();
             let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
             let mut out = ActBatch::default();

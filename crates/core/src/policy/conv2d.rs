@@ -242,13 +242,17 @@ impl Geometry {
                     for (c, dst) in out.chunks_mut(chunk * self.cout).enumerate() {
                         let (r0, n) = (img0 * positions + c * chunk, dst.len() / self.cout);
                         self.im2col(xs, img0, relu_input, r0, n, cols);
+                        // yᵀ [C_out, n] += W_pᵀ · colsᵀ, written into y's rows: gemm reads both
+                        // operands as they lie (W_pᵀ unit-stride down its columns, each field
+                        // contiguous), where `cols · W_p` had it copy `cols` element by element
+                        // into its panels first (most of a small batch's time).
                         matmul_one_thread(
-                            (n, self.cout, depth),
+                            (self.cout, n, depth),
                             dst,
-                            (self.cout, 1),
+                            (1, self.cout),
                             true,
-                            View::rows(&cols[..n * depth], depth),
-                            View::rows(wp, self.cout),
+                            View::transposed(wp, self.cout),
+                            View::transposed(&cols[..n * depth], depth),
                         );
                     }
                 })
@@ -607,13 +611,14 @@ impl CustomOp3 for ConvOp {
                         let (r0, n) = (img0 * positions + c * chunk, gc.len() / g.cout);
                         g.im2col(xs, img0, p.relu_input, r0, n, cols);
                         // ∂W_p [K, C_out] += colsᵀ · g'.
+                        // (as ∂W_pᵀ [C_out, K] += g'ᵀ · cols, the same orientation as the forward's).
                         matmul_one_thread(
-                            (depth, g.cout, n),
+                            (g.cout, depth, n),
                             dw,
-                            (g.cout, 1),
+                            (1, g.cout),
                             c > 0,
-                            View::transposed(&cols[..n * depth], depth),
-                            View::rows(gc, g.cout),
+                            View::transposed(gc, g.cout),
+                            View::rows(&cols[..n * depth], depth),
                         );
                         if let (Some(dxg), true) = (dxg.as_deref_mut(), col2im) {
                             // ∂cols [n, K] = g' · W_pᵀ, added back onto the fields' pixels.

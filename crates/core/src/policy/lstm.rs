@@ -13,16 +13,24 @@
 //! The gates' nonlinearities and the state update run as one fused Candle op
 //! ([`LstmPointwise`], forward and backward each one loop over the batch) after the two
 //! matmuls: Candle's per-op overhead, not arithmetic, is what a step of a small LSTM costs.
+//! A learner's unroll goes further: the input projection of the whole sequence (one product)
+//! and all its steps, forward and backward through time, are one op (`LstmUnroll`) around
+//! the same pointwise kernels.
 //! σ(x) is computed as ½ + ½·tanh(x/2) with herd's vectorised tanh (absolute error < 3e-7).
 //!
 //! [`CoreState`] is what an actor carries per environment: `h` and `c`, each `[B × H]`
 //! row-major, zeroed where an episode starts.
 
-use candle_core::{CpuStorage, CustomOp2, Device, Layout, Shape, Tensor};
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Device, Layout, Shape, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::fast_tanh::{cpu_f32, f32_of};
+use super::fused_linear::linear;
 use super::init::orthogonal;
+use super::matmul::{View, matmul, repeat_rows};
 use super::params::ParamStore;
 use crate::{HerdError, Result};
 
@@ -165,11 +173,12 @@ impl LstmCell {
         self.hidden
     }
 
-    /// The input half of every gate, `x·W_ihᵀ + b_ih + b_hh` for `x` `[N × in]`: one matmul
-    /// for a whole sequence, before the steps that need the previous `h`.
+    /// The input half of every gate, `x·W_ihᵀ + b_ih + b_hh` for `x` `[N × in]`: one product
+    /// ([`linear`], herd's products, as [`LstmCell::unroll`] uses) for all the rows, before
+    /// the steps that need the previous `h`.
     pub fn project_input(&self, x: &Tensor) -> Result<Tensor> {
         let bias = (&self.b_ih + &self.b_hh)?;
-        Ok(x.matmul(&self.w_ih.t()?)?.broadcast_add(&bias)?)
+        linear(x, &self.w_ih, &bias, None)
     }
 
     /// One step from projected inputs `xp` `[B × 4H]` and the state `h`, `c` `[B × H]`:
@@ -203,25 +212,62 @@ impl LstmCell {
     /// sequence `j` where `starts[s·B + j]` (an episode starts there). Returns every step's
     /// `h` and `c`, each `[S·B × H]`, with gradients through the whole unroll (truncated BPTT
     /// at the sequence's ends).
+    ///
+    /// CPU f32 tensors take `LstmUnroll`, one op over all the steps; anything else takes
+    /// one [`LstmCell::step`] (a few Candle ops) per time step as before, which gives the same
+    /// values up to the products' rounding (its [`LstmPointwise`] is CPU f32 only too, so
+    /// other devices and dtypes fail there as they did).
     pub fn unroll(&self, x: &Tensor, h0: &Tensor, c0: &Tensor, starts: &[bool]) -> Result<(Tensor, Tensor)> {
         let b = h0.dim(0)?;
         let n = x.dim(0)?;
-        if b == 0 || !n.is_multiple_of(b) || starts.len() != n {
+        let state_fits = h0.dims() == [b, self.hidden] && c0.dims() == [b, self.hidden];
+        if b == 0 || !n.is_multiple_of(b) || starts.len() != n || !state_fits {
             return Err(HerdError::shape(
                 "LstmCell::unroll",
-                format!("{n} input rows, {} start flags, {b} sequences", starts.len()),
+                format!(
+                    "{n} input rows, {} start flags, h0 {:?} and c0 {:?} for H = {}",
+                    starts.len(),
+                    h0.dims(),
+                    c0.dims(),
+                    self.hidden
+                ),
             ));
         }
-        let s_len = n / b;
-        let xp = self.project_input(x)?;
-        let dev = Device::Cpu;
+        let f32_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+        let weights = [&self.w_ih, &self.w_hh, &self.b_ih, &self.b_hh];
+        if !(f32_cpu(x) && x.rank() == 2 && weights.iter().all(|w| f32_cpu(w)) && f32_cpu(h0) && f32_cpu(c0))
+        {
+            return self.unroll_per_step(&self.project_input(x)?, h0, c0, starts);
+        }
+        // Packed as the op takes them: [W_ih | W_hh] and (b_ih + b_hh, h0, c0).
+        let w = Tensor::cat(&[&self.w_ih, &self.w_hh], 1)?;
+        let bias = (&self.b_ih + &self.b_hh)?;
+        let packed = Tensor::cat(&[&bias, &h0.flatten_all()?, &c0.flatten_all()?], 0)?;
+        let op = LstmUnroll { batch: b, starts: starts.to_vec(), gates: Mutex::new(Vec::new()) };
+        let out = x.contiguous()?.apply_op3(&w, &packed, op)?;
+        Ok((out.get(0)?, out.get(1)?))
+    }
+
+    /// [`LstmCell::unroll`] from the projected inputs `xp` `[S·B × 4H]`, one [`LstmCell::step`]
+    /// (a handful of Candle ops) per time step: the path of devices and dtypes that
+    /// [`LstmUnroll`] does not take.
+    fn unroll_per_step(
+        &self,
+        xp: &Tensor,
+        h0: &Tensor,
+        c0: &Tensor,
+        starts: &[bool],
+    ) -> Result<(Tensor, Tensor)> {
+        let b = h0.dim(0)?;
+        let s_len = xp.dim(0)? / b;
+        let dev = h0.device();
         let (mut h, mut c) = (h0.clone(), c0.clone());
         let (mut hs, mut cs) = (Vec::with_capacity(s_len), Vec::with_capacity(s_len));
         for s in 0..s_len {
             let row = &starts[s * b..(s + 1) * b];
             if row.iter().any(|&x| x) {
                 let keep: Vec<f32> = row.iter().map(|&st| if st { 0.0 } else { 1.0 }).collect();
-                let keep = Tensor::from_vec(keep, (b, 1), &dev)?;
+                let keep = Tensor::from_vec(keep, (b, 1), dev)?.to_dtype(h.dtype())?;
                 h = h.broadcast_mul(&keep)?;
                 c = c.broadcast_mul(&keep)?;
             }
@@ -231,6 +277,261 @@ impl LstmCell {
             (h, c) = (h2, c2);
         }
         Ok((Tensor::cat(&hs, 0)?, Tensor::cat(&cs, 0)?))
+    }
+}
+
+/// A whole unroll as one Candle op, the input projection included: inputs `x` `[N × in]`
+/// (all `N = S·B` rows, time-major), `W = [W_ih | W_hh]` `[4H × (in + H)]` and the packed
+/// `(b_ih + b_hh, h0, c0)` `[4H + 2·B·H]`; output `[2 × N × H]`, every step's `h` then every
+/// step's `c`, time-major as the input.
+///
+/// The forward pass projects every row at once, `xp = x·W_ihᵀ + b` (one product), then runs,
+/// for each step `s`, with the state `(h, c)` zeroed in the rows `j` where `starts[s·B + j]`,
+///
+/// ```text
+/// a_s = xp_s + h_{s-1}·W_hhᵀ              (one [B × H]·[H × 4H] product)
+/// (h_s, c_s) = pointwise(a_s, c_{s-1})    (the kernel of LstmPointwise)
+/// ```
+///
+/// and keeps the pre-activations `a` `[N × 4H]` for the backward pass, which is
+/// backpropagation through time (Werbos 1990) truncated at the sequence's start, backwards
+/// from the last step with the carried gradients `δh`, `δc` of the state after step `s`:
+///
+/// ```text
+/// (δa_s, δc_{s-1}) = pointwise_bwd(a_s, c_{s-1}, c_s, ∂h_s + δh, ∂c_s + δc)
+/// δh_{s-1} = δa_s·W_hh,   both zeroed in the rows where step s started an episode
+/// ∂W_ih = δaᵀ·x   ∂W_hh = Σ_s δa_sᵀ·h_{s-1} = δaᵀ·H_prev   ∂b = Σ_rows δa   ∂x = δa·W_ih
+/// ∂h0, ∂c0 = δh_{-1}, δc_{-1}
+/// ```
+///
+/// where `H_prev` stacks each step's (reset) previous `h`. Taking `x` rather than the
+/// projected `xp` keeps the `[N × 4H]` projection and its gradient out of Candle's graph
+/// (each would be an allocation, and the gradient a zero fill and an add, per train step).
+/// The products are [`super::matmul`]'s; every buffer is one per sequence or one per step's
+/// batch, not one per step.
+#[derive(Debug)]
+struct LstmUnroll {
+    /// Sequences B.
+    batch: usize,
+    /// `[N]`: whether row `s·B + j` starts an episode (its previous state counts as zero).
+    starts: Vec<bool>,
+    /// The forward pass's gate pre-activations `a` `[N × 4H]`, for the backward pass.
+    gates: Mutex<Vec<f32>>,
+}
+
+/// The sizes of an [`LstmUnroll`]: rows N, sequences B, input features, units H.
+#[derive(Debug, Clone, Copy)]
+struct UnrollDims {
+    n: usize,
+    b: usize,
+    input: usize,
+    hd: usize,
+}
+
+impl UnrollDims {
+    /// Gates per row, 4H.
+    fn g4(&self) -> usize {
+        4 * self.hd
+    }
+
+    /// Columns of `[W_ih | W_hh]`, in + H.
+    fn wc(&self) -> usize {
+        self.input + self.hd
+    }
+}
+
+impl LstmUnroll {
+    /// The sizes, from the three inputs' shapes checked against each other and the flags.
+    fn dims(&self, x: &Shape, w: &Shape, packed: &Shape) -> candle_core::Result<UnrollDims> {
+        let (n, input) = x.dims2()?;
+        let (g4, wc) = w.dims2()?;
+        let len = packed.dims1()?;
+        let b = self.batch;
+        let hd = wc.saturating_sub(input);
+        if g4 != 4 * hd || len != g4 + 2 * b * hd || b == 0 || n % b != 0 || self.starts.len() != n {
+            candle_core::bail!(
+                "herd-lstm-unroll: x {x:?}, [weight_ih | weight_hh] {w:?}, packed bias and state \
+                 {packed:?}, {b} sequences and {} start flags do not fit",
+                self.starts.len()
+            );
+        }
+        Ok(UnrollDims { n, b, input, hd })
+    }
+}
+
+/// `W_ihᵀ` `[in × 4H]` inside the row-major `[W_ih | W_hh]` of `d.wc()` columns.
+fn w_ih_t<'a>(w: &'a [f32], d: &UnrollDims) -> View<'a> {
+    View { data: w, rs: 1, cs: d.wc() }
+}
+
+/// `W_hh` `[4H × H]` inside `[W_ih | W_hh]`, or its transpose.
+fn w_hh_view<'a>(w: &'a [f32], d: &UnrollDims, transposed: bool) -> View<'a> {
+    let (rs, cs) = if transposed { (1, d.wc()) } else { (d.wc(), 1) };
+    View { data: &w[d.input..], rs, cs }
+}
+
+/// `prev`, a `[B × H]` state, as step `s` sees it: itself where no row of `starts` (that
+/// step's flags) is set, else copied into `scratch` with those rows zeroed.
+fn reset_rows<'a>(starts: &[bool], prev: &'a [f32], scratch: &'a mut [f32], hd: usize) -> &'a [f32] {
+    if !starts.iter().any(|&st| st) {
+        return prev;
+    }
+    scratch.copy_from_slice(prev);
+    zero_rows(starts, scratch, hd);
+    scratch
+}
+
+/// Zeroes the rows `j` of the `[B × H]` block `m` where `starts[j]`.
+fn zero_rows(starts: &[bool], m: &mut [f32], hd: usize) {
+    for (row, _) in m.chunks_exact_mut(hd).zip(starts).filter(|(_, st)| **st) {
+        row.fill(0.0);
+    }
+}
+
+impl CustomOp3 for LstmUnroll {
+    fn name(&self) -> &'static str {
+        "herd-lstm-unroll"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sp: &CpuStorage,
+        lp: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let d = self.dims(lx.shape(), lw.shape(), lp.shape())?;
+        let (x, w, packed) =
+            (f32_of(sx, lx, "x")?, f32_of(sw, lw, "weights")?, f32_of(sp, lp, "bias and state")?);
+        let UnrollDims { n, b, input, hd } = d;
+        let (g4, bh) = (d.g4(), b * hd);
+        let (bias, s0) = packed.split_at(g4);
+        // xp[N×4H] = b + x·W_ihᵀ, the pre-activations before the recurrent half.
+        let mut gates = repeat_rows(bias, n);
+        matmul((n, g4, input), &mut gates, (g4, 1), true, View::rows(x, input), w_ih_t(w, &d));
+        let w_hh_t = w_hh_view(w, &d, true);
+        let mut out = vec![0.0f32; 2 * n * hd];
+        let (h_all, c_all) = out.split_at_mut(n * hd);
+        let mut scratch = vec![0.0f32; 2 * bh];
+        let (h_scratch, c_scratch) = scratch.split_at_mut(bh);
+        for s in 0..n / b {
+            let starts = &self.starts[s * b..(s + 1) * b];
+            let (h_done, h_rest) = h_all.split_at_mut(s * bh);
+            let (c_done, c_rest) = c_all.split_at_mut(s * bh);
+            let (h_prev, c_prev) = match s {
+                0 => (&s0[..bh], &s0[bh..]),
+                _ => (&h_done[(s - 1) * bh..], &c_done[(s - 1) * bh..]),
+            };
+            let h_prev = reset_rows(starts, h_prev, h_scratch, hd);
+            let c_prev = reset_rows(starts, c_prev, c_scratch, hd);
+            let a = &mut gates[s * b * g4..(s + 1) * b * g4];
+            // a_s[B×4H] += h_{s-1}·W_hhᵀ.
+            matmul((b, g4, hd), a, (g4, 1), true, View::rows(h_prev, hd), w_hh_t);
+            fwd_rows(a, c_prev, &mut h_rest[..bh], &mut c_rest[..bh], hd);
+        }
+        match self.gates.lock() {
+            Ok(mut kept) => *kept = gates,
+            Err(_) => candle_core::bail!("herd-lstm-unroll: the kept pre-activations are poisoned"),
+        }
+        Ok((CpuStorage::F32(out), Shape::from_dims(&[2, n, hd])))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        packed: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = self.dims(x.shape(), w.shape(), packed.shape())?;
+        let UnrollDims { n, b, input, hd } = d;
+        let (g4, wc, bh) = (d.g4(), d.wc(), b * hd);
+        let grad = grad_res.contiguous()?;
+        let (x_store, x_layout) = x.storage_and_layout();
+        let (w_store, w_layout) = w.storage_and_layout();
+        let (p_store, p_layout) = packed.storage_and_layout();
+        let (r_store, r_layout) = res.storage_and_layout();
+        let (g_store, g_layout) = grad.storage_and_layout();
+        let xv = cpu_f32(&x_store, x_layout, "x")?;
+        let wv = cpu_f32(&w_store, w_layout, "weights")?;
+        let s0 = &cpu_f32(&p_store, p_layout, "bias and state")?[g4..];
+        let (h_all, c_all) = cpu_f32(&r_store, r_layout, "output")?.split_at(n * hd);
+        let (dh_out, dc_out) = cpu_f32(&g_store, g_layout, "gradient")?.split_at(n * hd);
+        let Ok(gates) = self.gates.lock() else {
+            candle_core::bail!("herd-lstm-unroll: the kept pre-activations are poisoned");
+        };
+        if gates.len() != n * g4 {
+            candle_core::bail!("herd-lstm-unroll: backward before forward");
+        }
+        let need_state = packed.track_op();
+        let w_hh = w_hh_view(wv, &d, false);
+        let mut dg = vec![0.0f32; n * g4];
+        // δh, δc of the state after the step being processed, then of the state before it.
+        let mut carry = vec![0.0f32; 3 * bh];
+        let (dh, rest) = carry.split_at_mut(bh);
+        let (mut dc, mut dc_prev) = rest.split_at_mut(bh);
+        let mut c_scratch = vec![0.0f32; bh];
+        for s in (0..n / b).rev() {
+            let starts = &self.starts[s * b..(s + 1) * b];
+            let rows = s * bh..(s + 1) * bh;
+            dh.iter_mut().zip(&dh_out[rows.clone()]).for_each(|(d, &g)| *d += g);
+            dc.iter_mut().zip(&dc_out[rows.clone()]).for_each(|(d, &g)| *d += g);
+            let c_prev = match s {
+                0 => &s0[bh..],
+                _ => &c_all[(s - 1) * bh..s * bh],
+            };
+            let c_prev = reset_rows(starts, c_prev, &mut c_scratch, hd);
+            let gate_rows = s * b * g4..(s + 1) * b * g4;
+            let da = &mut dg[gate_rows.clone()];
+            bwd_rows(&gates[gate_rows], c_prev, &c_all[rows], dh, dc, da, dc_prev, hd);
+            std::mem::swap(&mut dc, &mut dc_prev);
+            if s > 0 || need_state {
+                // δh_{s-1}[B×H] = δa_s[B×4H] · W_hh[4H×H].
+                matmul((b, hd, g4), dh, (hd, 1), false, View::rows(da, g4), w_hh);
+                zero_rows(starts, dh, hd);
+                zero_rows(starts, dc, hd);
+            }
+        }
+        let dw = if w.track_op() {
+            // ∂[W_ih | W_hh][4H × (in+H)] = δaᵀ·[x | H_prev], one block of columns at a time:
+            // δaᵀ[q, r] = δa[r, q] at r·4H + q.
+            let mut dw = vec![0.0f32; g4 * wc];
+            let da_t = View::transposed(&dg, g4);
+            matmul((g4, input, n), &mut dw, (wc, 1), false, da_t, View::rows(xv, input));
+            // H_prev[N×H]: h0, then every step's h but the last, zeroed where a step starts.
+            let mut h_prev = Vec::with_capacity(n * hd);
+            h_prev.extend_from_slice(&s0[..bh]);
+            h_prev.extend_from_slice(&h_all[..(n - b) * hd]);
+            zero_rows(&self.starts, &mut h_prev, hd);
+            matmul((g4, hd, n), &mut dw[input..], (wc, 1), false, da_t, View::rows(&h_prev, hd));
+            Some(Tensor::from_vec(dw, (g4, wc), w.device())?)
+        } else {
+            None
+        };
+        let dpacked = if need_state {
+            let mut dp = vec![0.0f32; g4];
+            for row in dg.chunks_exact(g4) {
+                dp.iter_mut().zip(row).for_each(|(d, &v)| *d += v);
+            }
+            dp.extend_from_slice(dh);
+            dp.extend_from_slice(dc);
+            Some(Tensor::from_vec(dp, g4 + 2 * bh, packed.device())?)
+        } else {
+            None
+        };
+        let dx = if x.track_op() {
+            // ∂x[N×in] = δa[N×4H] · W_ih[4H×in], W_ih the first `in` columns of W.
+            let mut dx = vec![0.0f32; n * input];
+            let w_ih = View { data: wv, rs: wc, cs: 1 };
+            matmul((n, input, g4), &mut dx, (input, 1), false, View::rows(&dg, g4), w_ih);
+            Some(Tensor::from_vec(dx, (n, input), x.device())?)
+        } else {
+            None
+        };
+        Ok((dx, dw, dpacked))
     }
 }
 
@@ -268,15 +569,7 @@ impl CustomOp2 for LstmPointwise {
         let (g, c) = (super::fast_tanh::contiguous(g, lg)?, super::fast_tanh::contiguous(c, lc)?);
         let mut out = vec![0.0f32; 2 * b * hd];
         let (h_out, c_out) = out.split_at_mut(b * hd);
-        #[cfg(target_arch = "x86_64")]
-        if super::fast_tanh::has_avx2_fma() {
-            // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            unsafe { wide::pointwise_fwd(g, c, h_out, c_out, hd) };
-        } else {
-            pointwise_fwd(g, c, h_out, c_out, hd);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        pointwise_fwd(g, c, h_out, c_out, hd);
+        fwd_rows(g, c, h_out, c_out, hd);
         Ok((CpuStorage::F32(out), Shape::from_dims(&[2, b, hd])))
     }
 
@@ -295,18 +588,42 @@ impl CustomOp2 for LstmPointwise {
         let (c2, dh, dc_in) = (&res[b * hd..], &grad[..b * hd], &grad[b * hd..]);
         let mut dg = vec![0.0f32; b * 4 * hd];
         let mut dc = vec![0.0f32; b * hd];
-        #[cfg(target_arch = "x86_64")]
-        if super::fast_tanh::has_avx2_fma() {
-            // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            unsafe { wide::pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd) };
-        } else {
-            pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        pointwise_bwd(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd);
+        bwd_rows(&g, &c0, c2, dh, dc_in, &mut dg, &mut dc, hd);
         let dev = c.device();
         Ok((Some(Tensor::from_vec(dg, (b, 4 * hd), dev)?), Some(Tensor::from_vec(dc, (b, hd), dev)?)))
     }
+}
+
+/// [`pointwise_fwd`] compiled for AVX2 and FMA where the CPU has them ([`wide`]).
+fn fwd_rows(g: &[f32], c: &[f32], h_out: &mut [f32], c_out: &mut [f32], hd: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if super::fast_tanh::has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA, checked just above.
+        unsafe { wide::pointwise_fwd(g, c, h_out, c_out, hd) };
+        return;
+    }
+    pointwise_fwd(g, c, h_out, c_out, hd);
+}
+
+/// [`pointwise_bwd`] compiled for AVX2 and FMA where the CPU has them ([`wide`]).
+#[allow(clippy::too_many_arguments)]
+fn bwd_rows(
+    g: &[f32],
+    c0: &[f32],
+    c2: &[f32],
+    dh: &[f32],
+    dc_in: &[f32],
+    dg: &mut [f32],
+    dc: &mut [f32],
+    hd: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if super::fast_tanh::has_avx2_fma() {
+        // SAFETY: the CPU has AVX2 and FMA, checked just above.
+        unsafe { wide::pointwise_bwd(g, c0, c2, dh, dc_in, dg, dc, hd) };
+        return;
+    }
+    pointwise_bwd(g, c0, c2, dh, dc_in, dg, dc, hd);
 }
 
 /// The forward pass of [`LstmPointwise`] over whole rows: `c' = σ(f)·c + σ(i)·tanh(g)` and
@@ -389,5 +706,276 @@ mod wide {
         hd: usize,
     ) {
         super::pointwise_bwd(g, c0, c2, dh, dc_in, dg, dc, hd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    use candle_core::Var;
+
+    /// How far the fused unroll may be from the per-step one, relative to `1 + |value|`: the
+    /// pointwise kernels are the same, the products sum in another order.
+    const TOL: f32 = 2e-5;
+
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                (((i as u32).wrapping_mul(2_654_435_761) ^ seed.wrapping_mul(40_503)) % 1000) as f32 / 500.0
+                    - 1.0
+            })
+            .map(|v| v * 0.6)
+            .collect()
+    }
+
+    fn flat(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}: lengths");
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= TOL * (1.0 + w.abs()), "{what}[{i}]: fused {g}, per step {w}");
+        }
+    }
+
+    /// The fused unroll against one [`LstmCell::step`] per time step (Candle's ops and the
+    /// same pointwise kernel): every step's `h` and `c`, and the gradients of a weighted sum
+    /// of both with respect to the inputs, the four weights and the initial state. The shapes
+    /// cover one sequence, a width that is not a multiple of the vector width, episodes that
+    /// start at step 0, in the middle, in every sequence at once, and a single step.
+    #[test]
+    fn fused_unroll_matches_the_per_step_path_and_its_gradients() {
+        /// B sequences of S steps, H units, `input` features; episodes start at the
+        /// (step, sequence) pairs `starts`.
+        struct Case {
+            b: usize,
+            hd: usize,
+            input: usize,
+            steps: usize,
+            starts: &'static [(usize, usize)],
+        }
+        let cases = [
+            Case { b: 3, hd: 5, input: 4, steps: 4, starts: &[(2, 1)] },
+            Case { b: 1, hd: 3, input: 2, steps: 5, starts: &[(0, 0), (3, 0)] },
+            Case { b: 4, hd: 8, input: 3, steps: 3, starts: &[] },
+            Case { b: 2, hd: 12, input: 6, steps: 6, starts: &[(1, 0), (1, 1), (4, 1), (5, 0)] },
+            Case { b: 5, hd: 9, input: 1, steps: 1, starts: &[(0, 2), (0, 4)] },
+            Case { b: 16, hd: 64, input: 4, steps: 7, starts: &[(0, 3), (2, 0), (2, 15), (6, 7)] },
+        ];
+        let dev = Device::Cpu;
+        for (ci, &Case { b, hd, input, steps, starts: start_at }) in cases.iter().enumerate() {
+            let n = steps * b;
+            let mut starts = vec![false; n];
+            for &(s, j) in start_at {
+                starts[s * b + j] = true;
+            }
+            let var = |len: usize, shape: &[usize], seed: u32| {
+                Var::from_vec(values(len, seed), shape, &dev).unwrap()
+            };
+            let w_ih = var(4 * hd * input, &[4 * hd, input], 1);
+            let w_hh = var(4 * hd * hd, &[4 * hd, hd], 2);
+            let b_ih = var(4 * hd, &[4 * hd], 3);
+            let b_hh = var(4 * hd, &[4 * hd], 4);
+            let x = var(n * input, &[n, input], 5);
+            let h0 = var(b * hd, &[b, hd], 6);
+            let c0 = var(b * hd, &[b, hd], 7);
+            let g_h = Tensor::from_vec(values(n * hd, 8), (n, hd), &dev).unwrap();
+            let g_c = Tensor::from_vec(values(n * hd, 9), (n, hd), &dev).unwrap();
+            let cell = LstmCell::from_tensors(
+                w_ih.as_tensor().clone(),
+                w_hh.as_tensor().clone(),
+                b_ih.as_tensor().clone(),
+                b_hh.as_tensor().clone(),
+            )
+            .unwrap();
+            let fused = cell.unroll(x.as_tensor(), h0.as_tensor(), c0.as_tensor(), &starts).unwrap();
+            let xp = cell.project_input(x.as_tensor()).unwrap();
+            let per_step = cell.unroll_per_step(&xp, h0.as_tensor(), c0.as_tensor(), &starts).unwrap();
+            assert_close(&flat(&fused.0), &flat(&per_step.0), &format!("case {ci} h"));
+            assert_close(&flat(&fused.1), &flat(&per_step.1), &format!("case {ci} c"));
+            let loss = |(h, c): &(Tensor, Tensor)| {
+                ((h * &g_h).unwrap().sum_all().unwrap() + (c * &g_c).unwrap().sum_all().unwrap()).unwrap()
+            };
+            let (lf, lp) = (loss(&fused), loss(&per_step));
+            let (gf, gp) = (lf.backward().unwrap(), lp.backward().unwrap());
+            // A second backward pass through the same graph reads the same kept gates.
+            let gf2 = lf.backward().unwrap();
+            for (v, name) in [
+                (&x, "x"),
+                (&w_ih, "w_ih"),
+                (&w_hh, "w_hh"),
+                (&b_ih, "b_ih"),
+                (&b_hh, "b_hh"),
+                (&h0, "h0"),
+                (&c0, "c0"),
+            ] {
+                let f = flat(gf.get(v.as_tensor()).unwrap());
+                assert_close(&f, &flat(gp.get(v.as_tensor()).unwrap()), &format!("case {ci} grad {name}"));
+                assert_eq!(f, flat(gf2.get(v.as_tensor()).unwrap()), "case {ci} grad {name}, twice");
+            }
+        }
+    }
+
+    /// A reset row passes no gradient to the state before it: with every sequence starting an
+    /// episode at step 0, the initial state gets a zero gradient and changes nothing.
+    #[test]
+    fn a_start_at_step_zero_cuts_the_initial_state_off() {
+        let (b, hd, input, steps) = (3, 4, 2, 3);
+        let dev = Device::Cpu;
+        let n = steps * b;
+        let starts: Vec<bool> = (0..n).map(|i| i < b).collect();
+        let t = |len: usize, shape: &[usize], seed: u32| {
+            Tensor::from_vec(values(len, seed), shape, &dev).unwrap()
+        };
+        let cell = LstmCell::from_tensors(
+            t(4 * hd * input, &[4 * hd, input], 1),
+            t(4 * hd * hd, &[4 * hd, hd], 2),
+            t(4 * hd, &[4 * hd], 3),
+            t(4 * hd, &[4 * hd], 4),
+        )
+        .unwrap();
+        let x = t(n * input, &[n, input], 5);
+        let h0 = Var::from_vec(values(b * hd, 6), (b, hd), &dev).unwrap();
+        let c0 = Var::from_vec(values(b * hd, 7), (b, hd), &dev).unwrap();
+        let (h, c) = cell.unroll(&x, h0.as_tensor(), c0.as_tensor(), &starts).unwrap();
+        let zeros = Tensor::zeros((b, hd), DType::F32, &dev).unwrap();
+        let (hz, cz) = cell.unroll(&x, &zeros, &zeros, &starts).unwrap();
+        assert_eq!(flat(&h), flat(&hz));
+        assert_eq!(flat(&c), flat(&cz));
+        let grads = (h.sum_all().unwrap() + c.sum_all().unwrap()).unwrap().backward().unwrap();
+        for v in [&h0, &c0] {
+            assert!(flat(grads.get(v.as_tensor()).unwrap()).iter().all(|&g| g == 0.0));
+        }
+        // With constant weights and inputs, only the state's gradient is asked for.
+        assert!(grads.get(&x).is_none());
+    }
+
+    /// Shapes that do not fit are a typed error naming the operation.
+    #[test]
+    fn unroll_rejects_a_state_of_the_wrong_width() {
+        let dev = Device::Cpu;
+        let t = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).unwrap();
+        let cell = LstmCell::from_tensors(t(&[8, 3]), t(&[8, 2]), t(&[8]), t(&[8])).unwrap();
+        let err = cell.unroll(&t(&[4, 3]), &t(&[2, 3]), &t(&[2, 3]), &[false; 4]).unwrap_err();
+        assert!(err.to_string().contains("LstmCell::unroll"), "{err}");
+        assert!(cell.unroll(&t(&[4, 3]), &t(&[2, 2]), &t(&[2, 2]), &[false; 3]).is_err());
+    }
+
+    /// Times `herd bench policy`'s recurrent train step (B = 256 sequences of T = 32, H = 64:
+    /// unroll, the IMPALA loss shape, backward, Adam). Run it on its own, in release:
+    /// `cargo test --release -p herd-core --lib lstm_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn lstm_timing() {
+        use crate::Space;
+        use crate::optim::{Optimizer, OptimizerKind};
+        use crate::policy::{ActorCritic, PolicySpec};
+        let hd = 64;
+        let spec = PolicySpec {
+            hidden: vec![],
+            recurrent: Some(RecurrentSpec { kind: RecurrentKind::Lstm, hidden: hd }),
+            ..PolicySpec::new(4, Space::Discrete { n: 2 })
+        };
+        let p = ActorCritic::new(spec, 0).unwrap();
+        let (t, b) = (32usize, 256usize);
+        let n = t * b;
+        let dev = Device::Cpu;
+        let mut opt = Optimizer::new(OptimizerKind::adam(), p.params()).unwrap();
+        let obs = Tensor::from_vec(
+            (0..n * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect::<Vec<f32>>(),
+            (n, 4),
+            &dev,
+        )
+        .unwrap();
+        let starts: Vec<bool> = (0..n).map(|i| i >= b && (i * 7919) % 20 == 0).collect();
+        let initial = CoreState::zeros(b, hd);
+        let actions = Tensor::from_vec((0..n as u32).map(|i| i % 2).collect::<Vec<u32>>(), n, &dev).unwrap();
+        let adv =
+            Tensor::from_vec((0..n).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), n, &dev).unwrap();
+        let target = Tensor::from_vec((0..n).map(|i| (i % 5) as f32).collect::<Vec<f32>>(), n, &dev).unwrap();
+        let mut train_step = || {
+            let out = p.forward_sequence(&obs, &initial, &starts).unwrap();
+            let logp = p.log_prob(&out.head, &actions).unwrap();
+            let pg = (logp * &adv).unwrap().mean_all().unwrap().neg().unwrap();
+            let vf =
+                (out.value - &target).unwrap().sqr().unwrap().mean_all().unwrap().affine(0.5, 0.0).unwrap();
+            let ent = p.entropy(&out.head).unwrap().mean_all().unwrap();
+            let loss = ((pg + vf).unwrap() - (ent * 0.01).unwrap()).unwrap();
+            let grads = loss.backward().unwrap();
+            opt.step(p.params(), &grads, 1e-4, Some(0.5)).unwrap();
+        };
+        for _ in 0..3 {
+            train_step();
+        }
+        let reps = 20;
+        let mut times = Vec::with_capacity(reps);
+        for _ in 0..reps {
+            let t0 = std::time::Instant::now();
+            train_step();
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        report(&format!("train step (forward_sequence, loss, backward, Adam) B={b} T={t} H={hd}"), times);
+    }
+
+    /// The core alone, fused against per step, on the same weights and the shapes of
+    /// [`lstm_timing`]: unroll and backward of a weighted sum of `h`.
+    #[test]
+    #[ignore]
+    fn lstm_timing_core() {
+        let (hd, t, b) = (64usize, 32usize, 256usize);
+        let n = t * b;
+        let dev = Device::Cpu;
+        let obs = Tensor::from_vec(
+            (0..n * 4).map(|i| (i % 13) as f32 * 0.05 - 0.3).collect::<Vec<f32>>(),
+            (n, 4),
+            &dev,
+        )
+        .unwrap();
+        let starts: Vec<bool> = (0..n).map(|i| i >= b && (i * 7919) % 20 == 0).collect();
+        let reps = 20;
+        let var =
+            |len: usize, shape: &[usize], seed: u32| Var::from_vec(values(len, seed), shape, &dev).unwrap();
+        let (w_ih, w_hh) = (var(4 * hd * 4, &[4 * hd, 4], 1), var(4 * hd * hd, &[4 * hd, hd], 2));
+        let (b_ih, b_hh) = (var(4 * hd, &[4 * hd], 3), var(4 * hd, &[4 * hd], 4));
+        let cell = LstmCell::from_tensors(
+            w_ih.as_tensor().clone(),
+            w_hh.as_tensor().clone(),
+            b_ih.as_tensor().clone(),
+            b_hh.as_tensor().clone(),
+        )
+        .unwrap();
+        let h0 = Tensor::zeros((b, hd), DType::F32, &dev).unwrap();
+        let g_h = Tensor::from_vec(values(n * hd, 8), (n, hd), &dev).unwrap();
+        for fused in [false, true] {
+            let mut times = Vec::with_capacity(reps);
+            for i in 0..reps + 3 {
+                let t0 = std::time::Instant::now();
+                let (h, _) = if fused {
+                    cell.unroll(&obs, &h0, &h0, &starts).unwrap()
+                } else {
+                    let xp = cell.project_input(&obs).unwrap();
+                    cell.unroll_per_step(&xp, &h0, &h0, &starts).unwrap()
+                };
+                let _grads = (h * &g_h).unwrap().sum_all().unwrap().backward().unwrap();
+                if i >= 3 {
+                    times.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            report(&format!("core unroll + backward, {}", if fused { "fused" } else { "per step" }), times);
+        }
+    }
+
+    fn report(what: &str, mut times: Vec<f64>) {
+        times.sort_by(f64::total_cmp);
+        let k = times.len();
+        eprintln!(
+            "{what}: median {:.2} ms (min {:.2}, max {:.2}) over {k}",
+            times[k / 2],
+            times[0],
+            times[k - 1]
+        );
     }
 }

@@ -90,3 +90,22 @@ pub fn matmul_threads() -> usize {
 }
 
 static MATMUL_THREADS: AtomicUsize = AtomicUsize::new(0);
+
+/// Runs `f` with herd's own kernels splitting their work over `threads` threads (a pool of
+/// its own, and [`matmul_threads`] = `threads` for the process): the convolutions' groups of
+/// images ([`conv2d`]) and the products large enough to split (`gemm` splits rows and columns,
+/// never a sum, so neither changes a bit). `threads ≤ 1` runs `f` as it is. For the learner's
+/// trainer thread (`learner.threads`) on a machine with cores to spare beside its actors;
+/// Candle's own generic ops keep `RAYON_NUM_THREADS`.
+pub fn with_kernel_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T> {
+    if threads <= 1 {
+        return Ok(f());
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("herd-kernel-{i}"))
+        .build()
+        .map_err(|e| HerdError::shape("with_kernel_threads", format!("a pool of {threads} threads: {e}")))?;
+    MATMUL_THREADS.store(threads, Ordering::Relaxed);
+    Ok(pool.install(f))
+}

@@ -344,6 +344,10 @@ pub struct LearnerConfig {
     /// `"cuda"` is GPU 0) in a herd built with `--features cuda`, for IMPALA and PPO with
     /// MLP policies. Actors always act on their CPU.
     pub device: String,
+    /// CPU threads the trainer's own kernels split each update over (the convolutions' groups
+    /// of images, the largest products); 1 by default, as the actors of a one-machine run use
+    /// the other cores. Results are the same bits on any count.
+    pub threads: u32,
 }
 
 impl Default for LearnerConfig {
@@ -357,6 +361,7 @@ impl Default for LearnerConfig {
             keep_checkpoints: 3,
             deterministic: false,
             device: "cpu".into(),
+            threads: 1,
         }
     }
 }
@@ -368,6 +373,7 @@ impl LearnerConfig {
         c.at_least("publish_every", self.publish_every, 1);
         c.positive("checkpoint_every_seconds", self.checkpoint_every_seconds);
         c.at_least("keep_checkpoints", self.keep_checkpoints, 1);
+        c.range("threads", self.threads, 1..=256);
         if let Err(why) = super::super::device::parse(&self.device) {
             c.require(false, "device", format_args!("{:?}", self.device), why);
         }
