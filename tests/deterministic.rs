@@ -128,6 +128,23 @@ fn dqn_is_deterministic_and_resumes_exactly() {
     );
 }
 
+/// The convolutional torso (MinAtar's network, its fused convolution ops) under IMPALA.
+#[test]
+fn conv_impala_is_deterministic_and_resumes_exactly() {
+    check("impala-minatar", "minatar-breakout-impala", "total_env_steps = 12000", 5_000);
+}
+
+/// The convolutional Q-network on byte images from prioritised replay.
+#[test]
+fn conv_dqn_is_deterministic_and_resumes_exactly() {
+    check(
+        "dqn-minatar",
+        "minatar-breakout-dqn",
+        "total_env_steps = 2400\n[replay]\nlearning_starts = 800\nbatch_size = 32",
+        1_600,
+    );
+}
+
 #[test]
 fn sac_is_deterministic_and_resumes_exactly() {
     check(

@@ -394,35 +394,27 @@ impl Geometry {
         )
     }
 
-    /// `W_p [K, C_out]` (rows in `(ky, kx, c_in)` order) from `[C_out, C_in, k, k]`.
+    /// Every filter value's place: `(i_p, i_w)`, its index in `W_p [K, C_out]` (rows in
+    /// `(ky, kx, c_in)` order) and in PyTorch's `[C_out, C_in, k, k]`.
+    fn filter_places(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        let (k, cin, cout) = (self.k, self.cin, self.cout);
+        (0..cout * cin * k * k).map(move |iw| {
+            let (o, c, ky, kx) = (iw / (cin * k * k), iw / (k * k) % cin, iw / k % k, iw % k);
+            (((ky * k + kx) * cin + c) * cout + o, iw)
+        })
+    }
+
+    /// `W_p` from `[C_out, C_in, k, k]`.
     fn pack(&self, w: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0f32; w.len()];
-        for o in 0..self.cout {
-            for c in 0..self.cin {
-                for ky in 0..self.k {
-                    for kx in 0..self.k {
-                        let p = (ky * self.k + kx) * self.cin + c;
-                        out[p * self.cout + o] = w[((o * self.cin + c) * self.k + ky) * self.k + kx];
-                    }
-                }
-            }
-        }
+        self.filter_places().for_each(|(ip, iw)| out[ip] = w[iw]);
         out
     }
 
     /// [`Self::pack`]'s inverse.
     fn unpack(&self, wp: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0f32; wp.len()];
-        for o in 0..self.cout {
-            for c in 0..self.cin {
-                for ky in 0..self.k {
-                    for kx in 0..self.k {
-                        let p = (ky * self.k + kx) * self.cin + c;
-                        out[((o * self.cin + c) * self.k + ky) * self.k + kx] = wp[p * self.cout + o];
-                    }
-                }
-            }
-        }
+        self.filter_places().for_each(|(ip, iw)| out[iw] = wp[ip]);
         out
     }
 }

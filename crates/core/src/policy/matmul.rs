@@ -173,7 +173,46 @@ fn product(
         let p = Product { rhs: View::rows(&packed, n), ..p };
         return run(Kernel::SmallK, &p, dst);
     }
+    if dst_cs == 1 && rhs.cs != 1 && (2..n).contains(&m) {
+        return column_major_then_moved(&p, dst, threads);
+    }
     call_gemm(&p, dst, threads)
+}
+
+thread_local! {
+    /// [`column_major_then_moved`]'s product before it is moved into place.
+    static COLUMN_MAJOR: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// A row-major destination of fewer rows than columns — a small batch through a layer,
+/// `x·Wᵀ` with `Wᵀ` a view of the weights: gemm solves a row-major product as its transpose
+/// (to write columns), whose left operand is then the weights, and copies them into its panels
+/// element by element on every call (`n·k` strided moves; 37 % of a MinAtar actor's time at
+/// batch 16 in the profile). Written column-major instead, the product keeps its orientation
+/// and gemm copies only the batch (`m·k`, fewer), then the `m·n` result is moved (or added)
+/// into `dst`. Each sum is the same products in the same order.
+fn column_major_then_moved(p: &Product<'_>, dst: &mut [f32], threads: bool) {
+    let (m, n) = (p.m, p.n);
+    COLUMN_MAJOR.with(|cell| {
+        let mut owned = Vec::new();
+        let mut guard = cell.try_borrow_mut();
+        let buf: &mut Vec<f32> = match guard.as_deref_mut() {
+            Ok(b) => b,
+            Err(_) => &mut owned,
+        };
+        if buf.len() < m * n {
+            buf.resize(m * n, 0.0);
+        }
+        let tmp = &mut buf[..m * n];
+        call_gemm(&Product { dst_rs: 1, dst_cs: m, accumulate: false, ..*p }, tmp, threads);
+        for i in 0..m {
+            let row = &mut dst[i * p.dst_rs..i * p.dst_rs + n];
+            for (j, d) in row.iter_mut().enumerate() {
+                let v = tmp[j * m + i];
+                *d = if p.accumulate { *d + v } else { v };
+            }
+        }
+    })
 }
 
 /// The product through `gemm`, on [`parallelism`]'s threads where `threads` allows.
