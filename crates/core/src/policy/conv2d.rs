@@ -394,27 +394,36 @@ impl Geometry {
         )
     }
 
-    /// Every filter value's place: `(i_p, i_w)`, its index in `W_p [K, C_out]` (rows in
-    /// `(ky, kx, c_in)` order) and in PyTorch's `[C_out, C_in, k, k]`.
-    fn filter_places(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+    /// Calls `f(i_p, i_w)` for every filter value: its index in `W_p [K, C_out]` (rows in
+    /// `(ky, kx, c_in)` order) and in PyTorch's `[C_out, C_in, k, k]` (in that order, so `i_w`
+    /// counts up; nested loops, no division per value: the act of a batch of one repacks its
+    /// filters on every call).
+    fn for_each_filter_place(&self, mut f: impl FnMut(usize, usize)) {
         let (k, cin, cout) = (self.k, self.cin, self.cout);
-        (0..cout * cin * k * k).map(move |iw| {
-            let (o, c, ky, kx) = (iw / (cin * k * k), iw / (k * k) % cin, iw / k % k, iw % k);
-            (((ky * k + kx) * cin + c) * cout + o, iw)
-        })
+        let mut iw = 0;
+        for o in 0..cout {
+            for c in 0..cin {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        f(((ky * k + kx) * cin + c) * cout + o, iw);
+                        iw += 1;
+                    }
+                }
+            }
+        }
     }
 
     /// `W_p` from `[C_out, C_in, k, k]`.
     fn pack(&self, w: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0f32; w.len()];
-        self.filter_places().for_each(|(ip, iw)| out[ip] = w[iw]);
+        self.for_each_filter_place(|ip, iw| out[ip] = w[iw]);
         out
     }
 
     /// [`Self::pack`]'s inverse.
     fn unpack(&self, wp: &[f32]) -> Vec<f32> {
         let mut out = vec![0.0f32; wp.len()];
-        self.filter_places().for_each(|(ip, iw)| out[iw] = wp[ip]);
+        self.for_each_filter_place(|ip, iw| out[iw] = wp[ip]);
         out
     }
 }
