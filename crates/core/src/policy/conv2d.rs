@@ -12,14 +12,21 @@
 //!
 //! where `g' = g ⊙ 1[y > 0]` when the output is ReLU-activated, and `∂x` is `∂cols` added back
 //! onto the positions the fields were read from (col2im), times `1[x > 0]` when the input was
-//! read through a ReLU. In channels-last layout the rows of `y = cols · W_p` are the output's
-//! own rows (no transpose), a field's `k` neighbouring pixels are `k·C_in` contiguous values
-//! (one copy), and the products are tall and skinny, the shape `gemm` tiles well.
+//! read through a ReLU; for a stride-1 layer `∂x` is computed instead as the forward pass of
+//! the transposed convolution (one more gather and product, no scatter). In channels-last
+//! layout the rows of `y = cols · W_p` are the output's own rows (no transpose) and a field's
+//! `k` neighbouring pixels are `k·C_in` contiguous values (one copy). The products run as
+//! `yᵀ = W_pᵀ · colsᵀ` and `∂W_pᵀ = g'ᵀ · cols`, the orientation in which `gemm` reads both
+//! operands where they lie instead of copying `cols` into its panels first.
 //!
-//! The rows are processed in chunks of about [`CHUNK_FLOATS`] values of `cols`, so that a
+//! The first layer of a torso reads observation rows ([`conv2d_observations`]): bytes or f32,
+//! planar or interleaved ([`ImageRows`]), each thread converting its own images just before
+//! their fields are gathered.
+//!
+//! The rows are processed in chunks of about 64 k values of `cols` (`CHUNK_FLOATS`), so that a
 //! chunk's fields stay in the cache between their gather and their product, in a scratch
-//! buffer each thread keeps ([`scratch`]): no allocation per chunk. Whole images form the
-//! groups of rows that threads share (`RAYON_NUM_THREADS`, [`super::matmul_threads`]): each
+//! buffer each thread keeps (`scratch`): no allocation per chunk. Whole images form the
+//! groups of rows that threads share ([`super::matmul_threads`], `learner.threads`): each
 //! group writes its own output rows and, in the backward pass, its own images' `∂x` and its own
 //! partial `∂W`, and the partials are summed in group order, so the result is the same bits on
 //! any number of threads.

@@ -7,7 +7,7 @@
 //! forward pass takes the maximum of the window's runs channel by channel and keeps where each
 //! came from (its window's first maximum in row-major order, as PyTorch's CPU kernel keeps; a
 //! NaN counts as a maximum), and the backward pass adds each output's gradient there, one
-//! scatter. Each application of the op keeps its own indices ([`PoolOp`]), as PyTorch's
+//! scatter. Each application of the op keeps its own indices (`PoolOp`), as PyTorch's
 //! autograd saves them.
 
 use std::sync::Mutex;
