@@ -25,7 +25,7 @@
 //!
 //! The rows are processed in chunks of about 64 k values of `cols` (`CHUNK_FLOATS`), so that a
 //! chunk's fields stay in the cache between their gather and their product, in a scratch
-//! buffer each thread keeps (`scratch`): no allocation per chunk. Whole images form the
+//! buffer each thread keeps ([`super::scratch`]): no allocation per chunk. Whole images form the
 //! groups of rows that threads share ([`super::matmul_threads`], `learner.threads`): each
 //! group writes its own output rows and, in the backward pass, its own images' `∂x` and its own
 //! partial `∂W`, and the partials are summed in group order, so the result is the same bits on
@@ -40,13 +40,13 @@
 
 use std::borrow::Cow;
 use std::cell::RefCell;
-use std::thread::LocalKey;
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::fast_tanh::{contiguous, cpu_f32, f32_of};
 use super::matmul::{View, matmul_one_thread, repeat_rows};
+use super::scratch::with_scratch;
 use crate::Result;
 
 /// How many values of `cols` one chunk of rows gathers before its product (256 KiB: the
@@ -245,7 +245,7 @@ impl Geometry {
             let img0 = group * gi;
             let images = out.len() / (positions * self.cout);
             x.with_images(self, img0, images, |xs| {
-                scratch(&COLS, chunk * depth, |cols| {
+                with_scratch(&COLS, chunk * depth, |cols| {
                     for (c, dst) in out.chunks_mut(chunk * self.cout).enumerate() {
                         let (r0, n) = (img0 * positions + c * chunk, dst.len() / self.cout);
                         self.im2col(xs, img0, relu_input, r0, n, cols);
@@ -454,20 +454,6 @@ thread_local! {
     static IMAGES: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Runs `f` on one of this thread's scratch buffers, of at least `len` values (kept between
-/// calls; a nested call on the same buffer gets one of its own).
-fn scratch<T>(key: &'static LocalKey<RefCell<Vec<f32>>>, len: usize, f: impl FnOnce(&mut [f32]) -> T) -> T {
-    key.with(|cell| match cell.try_borrow_mut() {
-        Ok(mut buf) => {
-            if buf.len() < len {
-                buf.resize(len, 0.0);
-            }
-            f(&mut buf[..len])
-        }
-        Err(_) => f(&mut vec![0.0; len]),
-    })
-}
-
 /// What a convolution reads: channels-last activations, or observation rows.
 #[derive(Clone, Copy)]
 enum Input<'a> {
@@ -496,11 +482,11 @@ impl<'a> Input<'a> {
         let len = count * g.image();
         match self {
             Self::Nhwc(x) => f(&x[img0 * g.image()..]),
-            Self::F32Rows(x, r) => scratch(&IMAGES, len, |buf| {
+            Self::F32Rows(x, r) => with_scratch(&IMAGES, len, |buf| {
                 r.convert(x, |v| v, img0, count, buf);
                 f(buf)
             }),
-            Self::U8Rows(x, r) => scratch(&IMAGES, len, |buf| {
+            Self::U8Rows(x, r) => with_scratch(&IMAGES, len, |buf| {
                 r.convert(x, f32::from, img0, count, buf);
                 f(buf)
             }),
@@ -575,7 +561,6 @@ impl CustomOp3 for ConvOp {
             _ => candle_core::bail!("herd-conv2d: x is not on the CPU"),
         };
         let wv = cpu_f32(&w_store, w_layout, "weight")?;
-        let wp = g.pack(wv);
         let (positions, depth, chunk, gi) = (g.positions(), g.depth(), g.chunk_rows(), g.group_images());
 
         // g' = g ⊙ 1[y > 0] where the output is ReLU-activated.
@@ -600,6 +585,8 @@ impl CustomOp3 for ConvOp {
             None => Vec::new(),
         };
         let col2im = want_dx && transposed.is_none();
+        // The packed filters only where ∂cols = g'·W_pᵀ needs them.
+        let wp = if col2im { g.pack(wv) } else { Vec::new() };
         let groups = gp.chunks(gi * positions * g.cout).count();
         let mut partials = vec![0.0f32; groups * depth * g.cout];
         let dx_parts: Vec<Option<&mut [f32]>> = if want_dx {
@@ -613,7 +600,7 @@ impl CustomOp3 for ConvOp {
             let images = gi.min(g.n - img0);
             let grads = &gp[img0 * positions * g.cout..(img0 + images) * positions * g.cout];
             xv.with_images(&g, img0, images, |xs| {
-                scratch(&COLS, 2 * chunk * depth, |buf| {
+                with_scratch(&COLS, 2 * chunk * depth, |buf| {
                     let (cols, dcols) = buf.split_at_mut(chunk * depth);
                     for (c, gc) in grads.chunks(chunk * g.cout).enumerate() {
                         let (r0, n) = (img0 * positions + c * chunk, gc.len() / g.cout);

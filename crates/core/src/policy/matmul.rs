@@ -28,6 +28,7 @@
 use gemm::{Parallelism, gemm};
 
 use super::fast_tanh::has_avx2_fma;
+use super::scratch::with_scratch;
 
 /// The largest dimension the skinny loops take.
 const SMALL: usize = 8;
@@ -114,7 +115,7 @@ pub(crate) fn matmul(
 }
 
 /// [`matmul`] on the calling thread whatever the thread setting: for callers that split a
-/// larger computation across threads themselves (the convolutions, [`super::conv2d`]), and
+/// larger computation across threads themselves (the convolutions of `policy::conv2d`), and
 /// whose sums must not depend on how many threads there are.
 ///
 /// # Panics
@@ -193,17 +194,7 @@ thread_local! {
 /// into `dst`. Each sum is the same products in the same order.
 fn column_major_then_moved(p: &Product<'_>, dst: &mut [f32], threads: bool) {
     let (m, n) = (p.m, p.n);
-    COLUMN_MAJOR.with(|cell| {
-        let mut owned = Vec::new();
-        let mut guard = cell.try_borrow_mut();
-        let buf: &mut Vec<f32> = match guard.as_deref_mut() {
-            Ok(b) => b,
-            Err(_) => &mut owned,
-        };
-        if buf.len() < m * n {
-            buf.resize(m * n, 0.0);
-        }
-        let tmp = &mut buf[..m * n];
+    with_scratch(&COLUMN_MAJOR, m * n, |tmp| {
         call_gemm(&Product { dst_rs: 1, dst_cs: m, accumulate: false, ..*p }, tmp, threads);
         for i in 0..m {
             let row = &mut dst[i * p.dst_rs..i * p.dst_rs + n];

@@ -21,6 +21,7 @@ pub mod max_pool;
 pub mod mlp;
 pub mod params;
 pub mod qnet;
+pub(crate) mod scratch;
 pub mod squashed_gaussian;
 pub mod twin_q;
 
